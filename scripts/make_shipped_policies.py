@@ -4,7 +4,8 @@
 
 Runs go to runs/shipped/runs/<name>_seed<k>; the policy directories (weights of seed 0,
 every seed's train_log, meta.json with the command and configs) are copied into
-src/resform/policies/<name>/. Configurations: resform.learning.retrain.shipped_configs().
+src/resform/policies/<name>/, with the ONNX export of the weights (policy.onnx).
+Configurations: resform.learning.retrain.shipped_configs().
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from pathlib import Path
 
 import torch
 
+from resform.deployment.export import export_onnx
 from resform.evaluation.rollout import run_episodes
 from resform.learning.policies import load_policy_controller
 from resform.learning.retrain import retrain_all
@@ -51,6 +53,8 @@ def main() -> int:
         if dest.exists():
             shutil.rmtree(dest)
         shutil.copytree(d, dest)
+        # the flight runtime flies shipped policies from this file, without torch
+        export_onnx(dest, dest / "policy.onnx")
         print(name, json.dumps(final))
     return 0
 

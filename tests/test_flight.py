@@ -597,19 +597,7 @@ def test_cli_fly_and_plot_flight(tmp_path: Path, simple_onnx: Path) -> None:
     ``resform plot-flight``; a crash-truncated log still plots."""
     from resform.cli import main
 
-    raw = flight_config_dict("paper_flight")
-    offs = [[0.0, 0.0, 0.0], *raw["formation"]["offsets"]]
-    for k, d in enumerate(raw["drones"]):
-        d.update(link="fake_tello", ip=f"127.0.0.{12 + k}", port=0,
-                 start=[*(LEADER_START + offs[k]).tolist(), 0.0])
-    raw["mocap"] = {"kind": "simulated"}
-    raw["tello"].update(state_port=0, local_address="127.0.0.1")
-    raw["policy"]["source"] = str(simple_onnx)
-    raw["limits"].update(hover_settle_s=0.5)
-    import tomllib  # noqa: F401 - the file below must be valid TOML
-
-    cfg_path = tmp_path / "fake_flight.toml"
-    cfg_path.write_text(_to_toml(raw))
+    cfg_path = _fake_cli_config(tmp_path, str(simple_onnx), 12)
     log_path = tmp_path / "cli.jsonl"
     rc = main(["fly", "--config", str(cfg_path), "--duration", "1.5", "--log", str(log_path),
                "--no-keys", "--quiet"])
@@ -623,6 +611,78 @@ def test_cli_fly_and_plot_flight(tmp_path: Path, simple_onnx: Path) -> None:
     assert main(["plot-flight", str(truncated), "--out", str(tmp_path / "f.png")]) == 0
     assert (tmp_path / "f.png").stat().st_size > 5_000
     assert main(["fly", "--config", str(tmp_path / "missing.toml")]) == 2
+
+
+def _fake_cli_config(tmp_path: Path, policy: str, first_ip: int) -> Path:
+    """The paper's flight on simulated hardware (fake_tello links, simulated mocap)."""
+    raw = flight_config_dict("paper_flight")
+    offs = [[0.0, 0.0, 0.0], *raw["formation"]["offsets"]]
+    for k, d in enumerate(raw["drones"]):
+        d.update(link="fake_tello", ip=f"127.0.0.{first_ip + k}", port=0,
+                 start=[*(LEADER_START + offs[k]).tolist(), 0.0])
+    raw["mocap"] = {"kind": "simulated"}
+    raw["tello"].update(state_port=0, local_address="127.0.0.1")
+    raw["policy"]["source"] = policy
+    raw["limits"].update(hover_settle_s=0.5)
+    cfg_path = tmp_path / "fake_flight.toml"
+    cfg_path.write_text(_to_toml(raw))
+    return cfg_path
+
+
+def test_fly_without_torch(tmp_path: Path) -> None:
+    """``resform fly`` with the shipped GAT (its shipped ``policy.onnx``) in a process where
+    ``import torch`` fails: observations, leader path, policy and links need no torch."""
+    import subprocess
+    import sys
+
+    from resform.learning.locate import shipped_policy_names
+
+    if "gat" not in shipped_policy_names():
+        pytest.skip("the shipped GAT policy is not installed")
+    cfg_path = _fake_cli_config(tmp_path, "gat", 40)
+    log_path = tmp_path / "notorch.jsonl"
+    code = (
+        "import sys\n"
+        "sys.modules['torch'] = None  # any 'import torch' now raises ImportError\n"
+        "from resform.cli import main\n"
+        f"rc = main(['fly', '--config', {str(cfg_path)!r}, '--duration', '2.0', '--log', "
+        f"{str(log_path)!r}, '--no-keys', '--quiet'])\n"
+        "assert sys.modules['torch'] is None\n"
+        "sys.exit(rc)\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0, res.stdout + res.stderr
+    log = read_flight_log(log_path)
+    assert log.summary is not None and log.summary["reason"] == "completed"
+    policy = log.header["policy"]
+    assert Path(policy["path"]).name == "policy.onnx" and policy["metadata"]["encoder"] == "gat"
+
+
+def test_shipped_onnx_matches_its_weights() -> None:
+    """Each shipped ``policy.onnx`` is the export of the shipped weights beside it (the
+    flight runtime picks it up without torch) and computes the same actions."""
+    from resform.deployment.flight import resolve_policy_onnx
+    from resform.learning.locate import file_sha256, shipped_dir, shipped_policy_names
+    from resform.learning.policies import load_actor
+
+    names = shipped_policy_names()
+    if not names:
+        pytest.skip("no shipped policies installed")
+    gen = torch.Generator().manual_seed(0)
+    for name in names:
+        onnx_path = shipped_dir() / name / "policy.onnx"
+        assert resolve_policy_onnx(name) == onnx_path, f"{name}: stale or missing policy.onnx"
+        policy = OnnxPolicy(onnx_path)
+        assert policy.metadata["weights_sha256"] == file_sha256(
+            shipped_dir() / name / "policy.safetensors")
+        actor, _ = load_actor(name)
+        so = torch.randn(7, 10, generator=gen)
+        nb = torch.randn(7, policy.n_max, 6, generator=gen)
+        mask = torch.rand(7, policy.n_max, generator=gen) < 0.5
+        with torch.no_grad():
+            want = actor(so, nb, mask).numpy()
+        got = policy(so.numpy(), nb.numpy(), mask.numpy())
+        np.testing.assert_allclose(got, want, atol=1e-5)
 
 
 def test_calibrate_rc_recovers_the_fake_gain() -> None:

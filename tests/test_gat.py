@@ -153,3 +153,35 @@ def test_running_norm_matches_batch_statistics():
     assert torch.allclose(norm.mean, allx.mean(0), atol=1e-5)
     assert torch.allclose(norm.var, allx.var(0, unbiased=False), atol=1e-4)
     assert norm.count.item() == mask.sum().item()
+
+
+def test_running_norm_vector_groups_pool_their_columns():
+    """With ``groups``, a vector's axes share the statistics of their stacked columns (an
+    axis with almost no spread is scaled like the others); other columns stay per-column."""
+    from resform.learning.networks import RunningNorm
+
+    norm = RunningNorm(4, groups=((0, 3),))
+    g = torch.Generator().manual_seed(1)
+    scale, shift = torch.tensor([1.0, 2.0, 0.01, 3.0]), torch.tensor([1.0, 0.0, -1.0, 2.0])
+    chunks = [torch.randn(40 + 10 * k, 4, generator=g) * scale + shift for k in range(3)]
+    for c in chunks:
+        norm.update(c)
+    allx = torch.cat(chunks)
+    stacked = allx[:, :3].reshape(-1)
+    assert torch.allclose(norm.mean[:3], stacked.mean().expand(3), atol=1e-5)
+    assert torch.allclose(norm.var[:3], stacked.var(unbiased=False).expand(3), atol=1e-4)
+    assert torch.allclose(norm.mean[3], allx[:, 3].mean(), atol=1e-5)
+    assert torch.allclose(norm.var[3], allx[:, 3].var(unbiased=False), atol=1e-4)
+
+
+def test_per_group_init_bounds():
+    from torch import nn
+
+    from resform.learning.networks import per_group_init
+
+    torch.manual_seed(0)
+    layer = nn.Linear(74, 256)
+    per_group_init(layer, 10)
+    w = layer.weight.detach()
+    assert w[:, :10].abs().max() <= 1 / 10**0.5 and w[:, :10].abs().max() > 0.9 / 10**0.5
+    assert w[:, 10:].abs().max() <= 1 / 64**0.5 and w[:, 10:].abs().max() > 0.9 / 64**0.5

@@ -139,3 +139,43 @@ def test_target_probability_draws_per_episode():
     assert torch.equal(out.state.attacker_targets[:, 0], out.metrics["attacked"])
     always = Simulator(make_scenario(attackers=[{**att[0], "target_probability": 1.0}])).reset(5)
     assert out.metrics["attacked"].any() and always.metrics["attacked"].all()
+
+
+@pytest.mark.parametrize("select", ["sort", "rank"])
+def test_observation_code_gives_the_same_values_on_numpy(select):
+    """The flight runtime feeds NumPy arrays to the very functions the simulator feeds torch
+    tensors: same neighbours, same observation, same jamming, on random swarms with ties
+    and drones out of range."""
+    from resform.simulation.observation import follower_self_mask
+
+    gen = torch.Generator().manual_seed(3)
+    B, N, M = 5, 7, 4
+    pos = torch.rand(B, N, 3, generator=gen) * 1.5
+    pos[0, 3] = pos[0, 2] + torch.tensor([0.3, 0.0, 0.0])  # equal distances from drone 2's
+    pos[0, 4] = pos[0, 2] - torch.tensor([0.3, 0.0, 0.0])  # neighbours: a tie
+    vel = torch.randn(B, N, 3, generator=gen)
+    acc = torch.randn(B, 3, generator=gen)
+    offsets = torch.randn(N, 3, generator=gen)
+    offsets[0] = 0.0
+    att_pos = torch.rand(B, 2, 3, generator=gen)
+    att_range = torch.tensor([0.6, 0.9])
+    targets = torch.rand(2, N - 1, generator=gen) < 0.7
+    link_t = ~under_attack(pos[:, 1:], att_pos, att_range, targets)
+    link_n = ~under_attack(pos[:, 1:].numpy(), att_pos.numpy(), att_range.numpy(),
+                           targets.numpy())
+    assert isinstance(link_n, np.ndarray)
+    np.testing.assert_array_equal(link_n, link_t.numpy())
+    assert (~link_t).any() and link_t.any()
+    import array_api_compat.numpy as xnp
+
+    mt = measure(pos, vel, acc, link_t, offsets, 0.8, M, select=select)
+    mn = measure(pos.numpy(), vel.numpy(), acc.numpy(), link_n, offsets.numpy(), 0.8, M,
+                 self_mask=follower_self_mask(N - 1, xp=xnp), select=select)
+    for name, a, b in zip(mt._fields, mt, mn, strict=True):
+        assert isinstance(b, np.ndarray), name
+        np.testing.assert_allclose(b, a.numpy(), atol=1e-6, err_msg=name)
+    assert mt.nbr_mask.any() and (~mt.nbr_mask).any()
+    for dual in (True, False):
+        ot, on = policy_observation(mt, dual), policy_observation(mn, dual)
+        for a, b in zip(ot, on, strict=True):
+            np.testing.assert_allclose(b, a.numpy(), atol=1e-6)

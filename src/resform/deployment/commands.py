@@ -29,12 +29,19 @@ def _load_config(args: argparse.Namespace):  # -> FlightConfig
     return cfg
 
 
-def _cmd_fly(args: argparse.Namespace) -> int:
-    import torch
+def _limit_torch_threads() -> None:
+    """One torch thread when torch is there (an export on the fly); flying needs no torch."""
+    try:
+        import torch
+    except ImportError:
+        return
+    torch.set_num_threads(1)
 
+
+def _cmd_fly(args: argparse.Namespace) -> int:
     from resform.deployment.flight import FlightRuntime
 
-    torch.set_num_threads(1)
+    _limit_torch_threads()
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     cfg = _load_config(args)
@@ -68,11 +75,9 @@ def _cmd_plot_flight(args: argparse.Namespace) -> int:
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
-    import torch
-
     from resform.deployment.flight import calibrate_rc
 
-    torch.set_num_threads(1)
+    _limit_torch_threads()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     cfg = _load_config(args)
     steps = [int(v) for v in args.rc.split(",")]

@@ -11,7 +11,9 @@ The exported graph has three inputs and one output, batch dimension dynamic:
 
 The file is self-contained (weights embedded, no ``.onnx.data`` side file). Its metadata
 (``metadata_props``) records the encoder, N_max, the decision period, the training
-``v_max`` / ``yaw_rate_max`` the action is normalised by, and the input layout version.
+``v_max`` / ``yaw_rate_max`` the action is normalised by, the input layout version and
+``weights_sha256``, the SHA-256 of the ``policy.safetensors`` it was exported from (the
+flight runtime uses a ``policy.onnx`` found beside the weights only when it matches).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from pathlib import Path
 
 import torch
 
+from resform.learning.locate import file_sha256, resolve_policy_file
 from resform.learning.networks import Actor
 from resform.learning.policies import load_actor
 from resform.simulation.observation import OBS_NBR_DIM, OBS_SELF_DIM
@@ -64,7 +67,8 @@ def export_onnx(policy: str | Path, out: str | Path, opset: int = 18) -> Path:
             "decision_period": meta.get("decision_period", "1"),
             "v_max": meta.get("v_max", str(dyn.v_max)),
             "yaw_rate_max": meta.get("yaw_rate_max", str(dyn.yaw_rate_max)),
-            "layout": LAYOUT_VERSION, "source": str(policy)}
+            "layout": LAYOUT_VERSION, "source": str(policy),
+            "weights_sha256": file_sha256(resolve_policy_file(policy))}
     del proto.metadata_props[:]
     for k, v in info.items():
         entry = proto.metadata_props.add()

@@ -15,7 +15,8 @@ the paper's real flight (section IV.E). Each tick:
    path ``p*_1(t) = p_hover + f(t) - f(0)`` (``resform.simulation.trajectories``);
 5. the followers' observation with THE training code -- ``under_attack`` (virtual jammers),
    ``measure`` and ``policy_observation`` from ``resform.simulation.observation`` on batch-1
-   torch tensors, the configured formation (``offsets_all``, leader row 0), ``comm_range``
+   NumPy arrays (that code is array-API generic; flying needs no torch), the configured
+   formation (``offsets_all``, leader row 0), ``comm_range``
    and ``n_max = min(N - 1, policy n_max)``, the neighbour buffer zero-padded (masked) to the
    ONNX model's ``n_max`` -- and the policy via onnxruntime (one batch of all followers);
    ``action[:3] * v_max`` (the training ``v_max`` from the ONNX metadata) is the world
@@ -40,7 +41,6 @@ e.g. :meth:`FlightRuntime.request_land`).
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import logging
 import math
 import os
@@ -54,8 +54,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import array_api_compat.numpy as xnp
 import numpy as np
-import torch
 
 from resform.deployment.flight_config import FlightConfig
 from resform.deployment.flight_log import FlightLogWriter
@@ -111,30 +111,53 @@ class _Abort(Exception):
 # --------------------------------------------------------------------------------------------
 
 
+def _onnx_matches(path: Path, weights_sha256: str) -> bool:
+    """``path`` is an export of the weights with this SHA-256 (its metadata says so)."""
+    import onnx
+
+    try:
+        model = onnx.load(str(path), load_external_data=False)
+    except Exception:  # noqa: BLE001 - a corrupt side file is simply not a match
+        return False
+    meta = {p.key: p.value for p in model.metadata_props}
+    return meta.get("weights_sha256") == weights_sha256
+
+
 def resolve_policy_onnx(source: str | Path, cache_dir: str | Path | None = None) -> Path:
-    """An ``.onnx`` file for ``source``: the file itself, or the export of a shipped policy
-    name / policy directory / run directory, cached by the weights' SHA-256 under
-    ``cache_dir`` (default ``$XDG_CACHE_HOME/resform/onnx`` or ``~/.cache/resform/onnx``)."""
+    """An ``.onnx`` file for ``source``: the file itself; the ``policy.onnx`` beside the
+    weights of a shipped name / policy directory / run when it was exported from exactly
+    those weights (the shipped policies carry one, so flying them needs no torch); else an
+    export (needs torch), cached by the weights' SHA-256 under ``cache_dir`` (default
+    ``$XDG_CACHE_HOME/resform/onnx`` or ``~/.cache/resform/onnx``)."""
+    from resform.learning.locate import file_sha256, resolve_policy_file
+
     src = Path(str(source)).expanduser()
     if src.suffix == ".onnx":
         if not src.is_file():
             raise FlightError(f"policy '{source}': no such .onnx file")
         return src
-    from resform.learning.policies import resolve_policy_file
-
     try:
         weights = resolve_policy_file(str(source))
     except RuntimeError as exc:  # CheckpointError
         raise FlightError(f"policy '{source}': {exc}") from exc
-    digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
+    sha = file_sha256(weights)
+    beside = weights.parent / "policy.onnx"
+    if beside.is_file() and _onnx_matches(beside, sha):
+        return beside
     if cache_dir is None:
         base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
         cache_dir = Path(base) / "resform" / "onnx"
     cache = Path(cache_dir).expanduser()
-    out = cache / f"{Path(str(source)).name or 'policy'}-{digest}.onnx"
+    out = cache / f"{Path(str(source)).name or 'policy'}-{sha[:16]}.onnx"
     if out.is_file():
         return out
-    from resform.deployment.export import export_onnx
+    try:
+        from resform.deployment.export import export_onnx
+    except ImportError as exc:
+        raise FlightError(
+            f"policy '{source}' has no policy.onnx exported from its weights, and exporting "
+            f"one needs torch ({exc}); run 'resform export --policy {source} --out FILE' "
+            "where torch is installed and fly with policy.source = FILE") from exc
 
     cache.mkdir(parents=True, exist_ok=True)
     tmp = cache / f".{out.name}.{os.getpid()}.tmp.onnx"
@@ -223,18 +246,19 @@ class VelocityEstimator:
 
 class LeaderReference:
     """``p*_1(t) = origin + f(t) - f(0)`` with its exact velocity and acceleration, tabulated
-    once (every ``dt`` s, linear interpolation; the trajectory code is torch). ``origin``
+    once (every ``dt`` s, linear interpolation; the simulator's closed form evaluated with
+    NumPy, :func:`~resform.simulation.trajectories.evaluate_numpy`). ``origin``
     may be set later (the leader's hover position at the start of the mission); beyond the
     table's end (``duration`` + 1 s) the reference stays at its last value."""
 
     def __init__(self, trajectory: Any, origin: np.ndarray, duration: float,
                  dt: float = 0.002) -> None:
-        from resform.simulation.trajectories import evaluate
+        from resform.simulation.trajectories import evaluate_numpy
 
         self.dt = dt
-        t = torch.arange(0.0, duration + 1.0 + dt, dt, dtype=torch.float64)
-        pos, vel, acc = evaluate(trajectory, t)
-        self._table = torch.cat([pos - pos[:1], vel, acc], dim=-1).numpy()
+        t = np.arange(0.0, duration + 1.0 + dt, dt, dtype=np.float64)
+        pos, vel, acc = evaluate_numpy(trajectory, t)
+        self._table = np.concatenate([pos - pos[:1], vel, acc], axis=-1)
         self.origin = np.asarray(origin, dtype=float)
 
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -275,15 +299,16 @@ class FormationController:
         self.n = n
         self.f = n - 1
         self.n_meas = min(n - 1, policy.n_max)
-        self.offsets_all = torch.tensor(cfg.offsets_all, dtype=torch.float32)
-        self.self_mask = follower_self_mask(self.f)
+        # NumPy arrays through the simulator's array-API observation code (no torch).
+        self.offsets_all = np.asarray(cfg.offsets_all, dtype=np.float32)
+        self.self_mask = follower_self_mask(self.f, xp=xnp)
         fnames = [d.name for d in cfg.followers]
-        self.att_pos = torch.tensor([[a.position for a in cfg.attackers]],
-                                    dtype=torch.float32).reshape(1, len(cfg.attackers), 3)
-        self.att_range = torch.tensor([a.range for a in cfg.attackers], dtype=torch.float32)
-        self.att_targets = torch.tensor(
+        self.att_pos = np.asarray([[a.position for a in cfg.attackers]],
+                                  dtype=np.float32).reshape(1, len(cfg.attackers), 3)
+        self.att_range = np.asarray([a.range for a in cfg.attackers], dtype=np.float32)
+        self.att_targets = np.asarray(
             [[a.targets is None or nm in a.targets for nm in fnames] for a in cfg.attackers],
-            dtype=torch.bool).reshape(len(cfg.attackers), self.f)
+            dtype=bool).reshape(len(cfg.attackers), self.f)
         self.v_max = np.asarray(cfg.limits.v_max, dtype=float)
         self.kp = cfg.control.leader_kp
         self._nbr = np.zeros((self.f, policy.n_max, 6), dtype=np.float32)
@@ -294,8 +319,8 @@ class FormationController:
         self.warm_up()
 
     def warm_up(self, ticks: int = 3) -> None:
-        """Run the tick's code a few times on a formation at rest: the first torch and
-        onnxruntime calls are slow (lazy initialisation) and must not stall the first tick
+        """Run the tick's code a few times on a formation at rest: the first onnxruntime
+        calls are slow (lazy initialisation) and must not stall the first tick
         of a mission."""
         pos = np.asarray(self.cfg.offsets_all, dtype=float) + np.array([0.0, 0.0, 1.0])
         usable = np.ones(self.n, dtype=bool)
@@ -309,14 +334,13 @@ class FormationController:
         """``[F]`` bool: follower jammed by a virtual attacker (on its measured position)."""
         if self.f == 0:
             return np.zeros((0,), dtype=bool)
-        p = torch.from_numpy(np.nan_to_num(pos[1:], nan=_FAR).astype(np.float32)).unsqueeze(0)
-        return under_attack(p, self.att_pos, self.att_range, self.att_targets)[0].numpy()
+        p = np.nan_to_num(pos[1:], nan=_FAR).astype(np.float32)[None]
+        return under_attack(p, self.att_pos, self.att_range, self.att_targets)[0]
 
     def leader_command(self, p1: np.ndarray, ref_p: np.ndarray, ref_v: np.ndarray
                        ) -> np.ndarray:
         return clip_velocity(ref_v + self.kp * (ref_p - p1), self.v_max)
 
-    @torch.no_grad()
     def step(self, pos: np.ndarray, vel: np.ndarray, usable: np.ndarray, ref_p: np.ndarray,
              ref_v: np.ndarray, ref_a: np.ndarray) -> FormationOutput:
         if self.f == 0:  # the leader alone (a first flight)
@@ -328,17 +352,17 @@ class FormationController:
         pos_obs = np.where(usable[:, None], pos, self._far)
         pos_obs = np.nan_to_num(pos_obs, nan=_FAR)
         vel_obs = np.where(usable[:, None], np.nan_to_num(vel), 0.0)
-        pos_t = torch.from_numpy(pos_obs.astype(np.float32)).unsqueeze(0)
-        vel_t = torch.from_numpy(vel_obs.astype(np.float32)).unsqueeze(0)
-        acc_t = torch.from_numpy(np.asarray(ref_a, dtype=np.float32)).unsqueeze(0)
+        pos_t = pos_obs.astype(np.float32)[None]
+        vel_t = vel_obs.astype(np.float32)[None]
+        acc_t = np.asarray(ref_a, dtype=np.float32)[None]
         attacked_t = under_attack(pos_t[:, 1:], self.att_pos, self.att_range, self.att_targets)
         link_up = ~attacked_t
         meas = measure(pos_t, vel_t, acc_t, link_up, self.offsets_all, self.cfg.comm_range,
                        self.n_meas, self_mask=self.self_mask)
         obs = policy_observation(meas, dual_mode=self.cfg.policy.dual_mode)
-        self_obs = obs.self_obs[0].numpy()
-        self._nbr[:, :self.n_meas] = obs.nbr_obs[0].numpy()
-        self._mask[:, :self.n_meas] = obs.nbr_mask[0].numpy()
+        self_obs = obs.self_obs[0]
+        self._nbr[:, :self.n_meas] = obs.nbr_obs[0]
+        self._mask[:, :self.n_meas] = obs.nbr_mask[0]
         hold = self.cfg.policy.hold_ticks
         if self._held is None or self._calls % hold == 0:
             self._held = self.policy(self_obs, self._nbr, self._mask)
@@ -347,7 +371,7 @@ class FormationController:
         cmd = np.zeros((self.n, 3))
         cmd[0] = self.leader_command(pos[0], ref_p, ref_v)
         cmd[1:] = clip_velocity(action[:, :3].astype(float) * self.policy.v_max, self.v_max)
-        return FormationOutput(cmd, attacked_t[0].numpy(), link_up[0].numpy(), action,
+        return FormationOutput(cmd, attacked_t[0], link_up[0], action,
                                self_obs, self._nbr.copy(), self._mask.copy())
 
 
@@ -436,7 +460,7 @@ class FlightRuntime:
         self._offsets = np.asarray(cfg.offsets_all, dtype=float)[1:]
         self.last_cmd = np.zeros((n, 3))
         self._still_since: list[float | None] = [None] * n
-        # tabulated now: the first torch.func call takes a second, not at mission start
+        # tabulated now, not at mission start
         self.reference = LeaderReference(cfg.trajectory, np.zeros(3), cfg.duration)
         self.mission_time = 0.0
         self._last_tick_t: float | None = None

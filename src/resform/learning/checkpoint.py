@@ -26,11 +26,13 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, safe_open, save_file
 
+from resform.learning.locate import (  # noqa: F401 - re-exported
+    CheckpointError,
+    latest_checkpoint,
+    list_checkpoints,
+)
+
 FORMAT = "resform-checkpoint-1"
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint file is missing, truncated, corrupt or not a resform checkpoint."""
 
 
 def _fsync_dir(path: Path) -> None:
@@ -120,28 +122,6 @@ def load_resume_file(path: Path) -> tuple[dict[str, torch.Tensor], dict]:
     except json.JSONDecodeError as exc:
         raise CheckpointError(f"{path}: resume metadata is not valid JSON") from exc
     return tensors, state
-
-
-def list_checkpoints(root: Path) -> list[Path]:
-    """Complete checkpoint directories under ``root``, oldest first."""
-    if not root.is_dir():
-        return []
-    dirs = [d for d in root.iterdir() if d.is_dir() and d.name.startswith("step_")
-            and (d / "policy.safetensors").is_file()]
-    return sorted(dirs, key=lambda d: int(d.name.split("_")[1]))
-
-
-def latest_checkpoint(root: Path) -> Path:
-    """The checkpoint ``latest`` names, or the newest complete one."""
-    ptr = root / "latest"
-    if ptr.is_file():
-        cand = root / ptr.read_text().strip()
-        if (cand / "policy.safetensors").is_file():
-            return cand
-    ckpts = list_checkpoints(root)
-    if not ckpts:
-        raise CheckpointError(f"{root}: no checkpoint found")
-    return ckpts[-1]
 
 
 def flatten_optimizer(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:

@@ -46,6 +46,12 @@ class PPOConfig:
                          "option; on, see docs/design.md)")
     init_log_std: float = _f(math.log(1.0 / 3.0), "initial log-std of the Gaussian policy "
                              "(ML-Agents' std 1 on its [-3, 3] action scale)")
+    norm_groups: str = _f("axis", "normaliser statistics per column (axis) or shared by the "
+                          "three axes of each vector (vector, ours)")
+    encoder_dim: int = _f(0, "width of the attention encoders (0: 64 for the GAT, 128 for "
+                          "the entity encoder; the flatten encoder ignores it) (ours)")
+    input_init: str = _f("joint", "init of the trunk's first layer: joint (PyTorch default over "
+                         "o1 || s') | per-group (own bound per input group, ours)")
     checkpoints: int = _f(10, "checkpoints written over the run (plus the final one)")
     threads: int = _f(0, "torch intra-op threads; 0 keeps torch's default")
     log_every: int = _f(1, "write a CSV row every this many updates")

@@ -178,17 +178,21 @@ class FlattenEncoder(nn.Module):
 ENCODERS = ("gat", "gat-sigmoid", "gat-linear", "entity", "mlp", "mlp-pad64")
 
 
-def make_encoder(kind: str, self_dim: int, nbr_dim: int, n_max: int) -> nn.Module:
+def make_encoder(kind: str, self_dim: int, nbr_dim: int, n_max: int,
+                 dim: int = 0) -> nn.Module:
     """``gat`` | ``gat-sigmoid`` (the paper's plain sigmoid) | ``gat-linear`` (no output
-    activation, an ablation) | ``entity`` | ``mlp``."""
+    activation, an ablation) | ``entity`` | ``mlp``. ``dim`` is the attention encoders'
+    width (0: their defaults, 64 for the GAT, 128 for the entity encoder); the flatten
+    encoders have no width to choose."""
+    gat_dim = dim or 64
     if kind == "gat":
-        return GATEncoder(self_dim, nbr_dim)
+        return GATEncoder(self_dim, nbr_dim, dim=gat_dim)
     if kind == "gat-sigmoid":
-        return GATEncoder(self_dim, nbr_dim, centered=False)
+        return GATEncoder(self_dim, nbr_dim, dim=gat_dim, centered=False)
     if kind == "gat-linear":
-        return GATEncoder(self_dim, nbr_dim, activation=False)
+        return GATEncoder(self_dim, nbr_dim, dim=gat_dim, activation=False)
     if kind == "entity":
-        return EntityAttentionEncoder(self_dim, nbr_dim)
+        return EntityAttentionEncoder(self_dim, nbr_dim, dim=dim or 128)
     if kind == "mlp":
         return FlattenEncoder(nbr_dim, n_max)
     if kind == "mlp-pad64":

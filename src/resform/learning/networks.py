@@ -31,20 +31,50 @@ def mlp(in_dim: int, hidden: int, out_dim: int, layers: int = 2) -> nn.Sequentia
     return nn.Sequential(*mods)
 
 
+@torch.no_grad()
+def per_group_init(layer: nn.Linear, split: int) -> None:
+    """Re-draw ``layer``'s weight columns ``[:split]`` and ``[split:]`` with PyTorch's
+    default bound ``1/sqrt(fan_in)`` computed per column group (bias with the first group).
+
+    Equivalent to ``Linear(o1) + Linear(s')``: the own-state weights keep the scale they
+    would have without the encoder, instead of shrinking as the encoder widens the input
+    (the zero-padded ``mlp-pad64`` ablation in ``docs/design.md`` shows that shrink costs
+    formation error in the normal mode, where the encoder's output is zero).
+    """
+    for cols in (slice(0, split), slice(split, layer.in_features)):
+        w = layer.weight[:, cols]
+        bound = 1.0 / math.sqrt(w.shape[1])
+        w.uniform_(-bound, bound)
+    layer.bias.uniform_(-1.0 / math.sqrt(split), 1.0 / math.sqrt(split))
+
+
+#: Column groups of o1 and o2 that are one physical 3-vector each (docs/observation.md).
+SELF_VECTOR_GROUPS = ((0, 3), (3, 6), (6, 9))
+NBR_VECTOR_GROUPS = ((0, 3), (3, 6))
+
+
 class RunningNorm(nn.Module):
     """Observation normaliser (ML-Agents' ``normalize``): ``clip((x - mean) / std, +-5)``.
 
     Statistics are buffers (saved with the weights, constants in an ONNX export), updated
     from rollouts with Chan's parallel mean/variance formula; rows where ``mask`` is False
     (neighbour padding) neither update them nor leave zero after normalisation.
+
+    ``groups`` (ours): column ranges ``(start, stop)`` that share one mean and variance,
+    pooled over their columns. Used for the three axes of a vector (velocity, slot error):
+    with per-axis statistics an axis the training missions barely excite (z: the paper's
+    pool is planar) gets a tiny variance, and an unseen vertical motion (the lemniscate)
+    is blown up to the clip; pooled, z is scaled like x and y.
     """
 
-    def __init__(self, dim: int, clip: float = 5.0) -> None:
+    def __init__(self, dim: int, clip: float = 5.0,
+                 groups: tuple[tuple[int, int], ...] = ()) -> None:
         super().__init__()
         self.register_buffer("mean", torch.zeros(dim))
         self.register_buffer("var", torch.ones(dim))
         self.register_buffer("count", torch.zeros(()))
         self.clip = clip
+        self.groups = groups
 
     @torch.no_grad()
     def update(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> None:
@@ -55,6 +85,10 @@ class RunningNorm(nn.Module):
         if n == 0:
             return
         b_mean, b_var = x.mean(0), x.var(0, unbiased=False)
+        for lo, hi in self.groups:  # pool: the variance of the group's columns stacked
+            g_mean = b_mean[lo:hi].mean()
+            b_var[lo:hi] = (b_var[lo:hi] + (b_mean[lo:hi] - g_mean) ** 2).mean()
+            b_mean[lo:hi] = g_mean
         tot = self.count + n
         delta = b_mean - self.mean
         self.mean += delta * n / tot
@@ -71,13 +105,21 @@ class EncodedMLP(nn.Module):
     and always when ``normalize`` is False)."""
 
     def __init__(self, encoder: str, n_max: int, out_dim: int, hidden: int = 256,
-                 normalize: bool = True) -> None:
+                 normalize: bool = True, input_init: str = "joint",
+                 encoder_dim: int = 0, norm_groups: str = "axis") -> None:
         super().__init__()
         self.normalize = normalize
-        self.norm_self = RunningNorm(OBS_SELF_DIM)
-        self.norm_nbr = RunningNorm(OBS_NBR_DIM)
-        self.encoder = make_encoder(encoder, OBS_SELF_DIM, OBS_NBR_DIM, n_max)
+        if norm_groups not in ("axis", "vector"):
+            raise ValueError(f"norm_groups must be 'axis' or 'vector', not {norm_groups!r}")
+        vec = norm_groups == "vector"
+        self.norm_self = RunningNorm(OBS_SELF_DIM, groups=SELF_VECTOR_GROUPS if vec else ())
+        self.norm_nbr = RunningNorm(OBS_NBR_DIM, groups=NBR_VECTOR_GROUPS if vec else ())
+        self.encoder = make_encoder(encoder, OBS_SELF_DIM, OBS_NBR_DIM, n_max, encoder_dim)
         self.trunk = mlp(OBS_SELF_DIM + self.encoder.out_dim, hidden, out_dim)
+        if input_init == "per-group":
+            per_group_init(self.trunk[0], OBS_SELF_DIM)
+        elif input_init != "joint":
+            raise ValueError(f"input_init must be 'joint' or 'per-group', not {input_init!r}")
 
     def update_normalizer(self, self_obs: torch.Tensor, nbr: torch.Tensor,
                           mask: torch.Tensor) -> None:
@@ -97,9 +139,12 @@ class Actor(nn.Module):
     """Gaussian policy with tanh-bounded mean and state-independent log-std."""
 
     def __init__(self, encoder: str, n_max: int, hidden: int = 256,
-                 init_log_std: float = math.log(1.0 / 3.0), normalize: bool = False) -> None:
+                 init_log_std: float = math.log(1.0 / 3.0), normalize: bool = False,
+                 input_init: str = "joint", encoder_dim: int = 0,
+                 norm_groups: str = "axis") -> None:
         super().__init__()
-        self.net = EncodedMLP(encoder, n_max, ACTION_DIM, hidden, normalize)
+        self.net = EncodedMLP(encoder, n_max, ACTION_DIM, hidden, normalize, input_init,
+                              encoder_dim, norm_groups)
         self.log_std = nn.Parameter(torch.full((ACTION_DIM,), float(init_log_std)))
 
     def forward(self, self_obs: torch.Tensor, nbr: torch.Tensor,
@@ -117,9 +162,11 @@ class Critic(nn.Module):
     """State-value function with the actor's trunk shape and one output."""
 
     def __init__(self, encoder: str, n_max: int, hidden: int = 256,
-                 normalize: bool = False) -> None:
+                 normalize: bool = False, input_init: str = "joint",
+                 encoder_dim: int = 0, norm_groups: str = "axis") -> None:
         super().__init__()
-        self.net = EncodedMLP(encoder, n_max, 1, hidden, normalize)
+        self.net = EncodedMLP(encoder, n_max, 1, hidden, normalize, input_init, encoder_dim,
+                              norm_groups)
 
     def forward(self, self_obs: torch.Tensor, nbr: torch.Tensor,
                 mask: torch.Tensor) -> torch.Tensor:

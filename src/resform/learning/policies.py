@@ -9,45 +9,20 @@ else its newest checkpoint.
 from __future__ import annotations
 
 import json
-from importlib import resources
 from pathlib import Path
 
 import torch
 
-from resform.learning.checkpoint import CheckpointError, latest_checkpoint, load_policy_file
+from resform.learning.checkpoint import CheckpointError, load_policy_file
+from resform.learning.locate import (  # noqa: F401 - re-exported
+    SHIPPED,
+    resolve_policy_file,
+    shipped_dir,
+    shipped_policy_names,
+)
 from resform.learning.networks import Actor
 from resform.simulation.observation import Measurements, PolicyObservation
 from resform.simulation.scenario import Scenario
-
-SHIPPED = ("gat", "ppo", "sac")
-
-
-def shipped_dir() -> Path:
-    return Path(str(resources.files("resform"))) / "policies"
-
-
-def shipped_policy_names() -> list[str]:
-    root = shipped_dir()
-    return [n for n in SHIPPED if (root / n / "policy.safetensors").is_file()]
-
-
-def resolve_policy_file(name_or_dir: str | Path) -> Path:
-    """A shipped name (gat | ppo | sac), a policy directory, a run directory or a file."""
-    p = Path(name_or_dir)
-    if str(name_or_dir) in SHIPPED and not p.exists():
-        f = shipped_dir() / str(name_or_dir) / "policy.safetensors"
-        if not f.is_file():
-            raise CheckpointError(f"shipped policy '{name_or_dir}' is not installed ({f})")
-        return f
-    if p.is_file():
-        return p
-    for cand in (p / "policy.safetensors", p / "final" / "policy.safetensors"):
-        if cand.is_file():
-            return cand
-    if (p / "checkpoints").is_dir():
-        return latest_checkpoint(p / "checkpoints") / "policy.safetensors"
-    raise CheckpointError(f"{p}: no policy found (expected policy.safetensors, final/ or "
-                          "checkpoints/)")
 
 
 def load_actor(name_or_dir: str | Path) -> tuple[Actor, dict[str, str]]:
@@ -56,7 +31,8 @@ def load_actor(name_or_dir: str | Path) -> tuple[Actor, dict[str, str]]:
     tensors, meta = load_policy_file(path)
     try:
         actor = Actor(meta["encoder"], int(meta["n_max"]), int(meta.get("hidden", 256)),
-                      normalize=meta.get("normalize", "0") == "1")
+                      normalize=meta.get("normalize", "0") == "1",
+                      encoder_dim=int(meta.get("encoder_dim", "0")))
         actor.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("actor.")})
     except (KeyError, RuntimeError, ValueError) as exc:
         raise CheckpointError(f"{path}: weights do not match a resform actor: {exc}") from exc

@@ -334,6 +334,7 @@ class Trainer:
     def policy_meta(self) -> dict[str, str]:
         return {"algo": "ppo", "encoder": self.cfg.encoder,
                 "n_max": str(self.params.scenario.n_max), "hidden": str(self.cfg.hidden),
+                "encoder_dim": str(self.cfg.encoder_dim),
                 "decision_period": str(self.cfg.decision_period),
                 "normalize": str(int(self.cfg.normalize)),
                 "v_max": str(self.params.scenario.dynamics.v_max),
@@ -373,8 +374,10 @@ def build_trainer(cfg: PPOConfig) -> Trainer:
     scen = load_scenario(cfg.scenario)
     params = SimParams.from_scenario(scen)
     torch.manual_seed(cfg.seed)
-    actor = Actor(cfg.encoder, scen.n_max, cfg.hidden, cfg.init_log_std, cfg.normalize)
-    critic = Critic(cfg.critic_encoder or cfg.encoder, scen.n_max, cfg.hidden, cfg.normalize)
+    actor = Actor(cfg.encoder, scen.n_max, cfg.hidden, cfg.init_log_std, cfg.normalize,
+                  cfg.input_init, cfg.encoder_dim, cfg.norm_groups)
+    critic = Critic(cfg.critic_encoder or cfg.encoder, scen.n_max, cfg.hidden, cfg.normalize,
+                    cfg.input_init, cfg.encoder_dim, cfg.norm_groups)
     opt = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()), lr=cfg.lr)
     return Trainer(cfg, params, actor, critic, opt,
                    torch.Generator().manual_seed(cfg.seed),

@@ -32,16 +32,24 @@ Observation layout (ENU world frame, SI units), for follower i with slot offset 
 
 The leader counts as a sensed neighbour (p*_11 = 0) when it is within d_c: sensing is
 not the jammed link.
+
+Array types: every function is written against the Python array API standard through
+``array_api_compat``, so it takes torch tensors (the simulator, training, and the
+compiled fast path) or NumPy arrays (the flight runtime, which runs without torch) and
+returns the same kind. One implementation, two array libraries; the tests check that both
+give the same values.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
-import torch
+from array_api_compat import array_namespace, device
 
 OBS_SELF_DIM = 10
 OBS_NBR_DIM = 6
+
+Array = Any  # a torch.Tensor or a numpy.ndarray (any array-API array)
 
 
 class Measurements(NamedTuple):
@@ -52,38 +60,44 @@ class Measurements(NamedTuple):
         leader_rel ``[B, F, 3]`` (p_i - p_1, zero when jammed); leader_vel, leader_acc
         ``[B, F, 3]`` (zero when jammed); nbr_rel ``[B, F, M, 3]`` (p_j - p_i);
         nbr_vel ``[B, F, M, 3]``; nbr_offset ``[B, F, M, 3]`` (p*_1j - p*_1i);
-        nbr_mask ``[B, F, M]`` bool; nbr_index ``[B, F, M]`` long agent ids (0 = leader,
+        nbr_mask ``[B, F, M]`` bool; nbr_index ``[B, F, M]`` int64 agent ids (0 = leader,
         -1 for padding); offsets ``[F, 3]`` the followers' own slots p*_1i.
     """
 
-    ego_vel: torch.Tensor
-    link_up: torch.Tensor
-    leader_rel: torch.Tensor
-    leader_vel: torch.Tensor
-    leader_acc: torch.Tensor
-    nbr_rel: torch.Tensor
-    nbr_vel: torch.Tensor
-    nbr_offset: torch.Tensor
-    nbr_mask: torch.Tensor
-    nbr_index: torch.Tensor
-    offsets: torch.Tensor
+    ego_vel: Array
+    link_up: Array
+    leader_rel: Array
+    leader_vel: Array
+    leader_acc: Array
+    nbr_rel: Array
+    nbr_vel: Array
+    nbr_offset: Array
+    nbr_mask: Array
+    nbr_index: Array
+    offsets: Array
 
 
 class PolicyObservation(NamedTuple):
     """The learned policy's input. Shapes: self ``[B, F, 10]``, nbr ``[B, F, M, 6]``,
     mask ``[B, F, M]`` bool."""
 
-    self_obs: torch.Tensor
-    nbr_obs: torch.Tensor
-    nbr_mask: torch.Tensor
+    self_obs: Array
+    nbr_obs: Array
+    nbr_mask: Array
+
+
+def _torch_namespace() -> Any:
+    import array_api_compat.torch as xp  # noqa: PLC0415 - only when no array says which
+
+    return xp
 
 
 def under_attack(
-    follower_pos: torch.Tensor,
-    attacker_pos: torch.Tensor,
-    attacker_range: torch.Tensor,
-    attacker_targets: torch.Tensor,
-) -> torch.Tensor:
+    follower_pos: Array,
+    attacker_pos: Array,
+    attacker_range: Array,
+    attacker_targets: Array,
+) -> Array:
     """Eq. "dos": follower a is jammed when ``||p_a - p_DoS|| <= kappa`` (boundary inclusive)
     for some attacker that targets it.
 
@@ -92,33 +106,38 @@ def under_attack(
         attacker_targets ``[A, F]`` or per environment ``[B, A, F]`` bool.
         Returns ``[B, F]`` bool.
     """
+    xp = array_namespace(follower_pos)
     if attacker_pos.shape[-2] == 0:
-        return torch.zeros(follower_pos.shape[:-1], dtype=torch.bool, device=follower_pos.device)
-    d = torch.linalg.vector_norm(follower_pos.unsqueeze(2) - attacker_pos.unsqueeze(1), dim=-1)
-    hit = (d <= attacker_range) & attacker_targets.transpose(-1, -2)  # [B, F, A]
-    return hit.any(dim=-1)
+        return xp.zeros(follower_pos.shape[:-1], dtype=xp.bool, device=device(follower_pos))
+    diff = follower_pos[:, :, None, :] - attacker_pos[:, None, :, :]
+    d = xp.linalg.vector_norm(diff, axis=-1)
+    hit = (d <= attacker_range) & attacker_targets.mT  # [B, F, A]
+    return xp.any(hit, axis=-1)
 
 
-def pairwise_distance(pos: torch.Tensor) -> torch.Tensor:
+def pairwise_distance(pos: Array) -> Array:
     """``[B, N, 3] -> [B, N, N]`` Euclidean distances (exact zeros on the diagonal)."""
-    diff = pos.unsqueeze(2) - pos.unsqueeze(1)
-    return torch.linalg.vector_norm(diff, dim=-1)
+    xp = array_namespace(pos)
+    return xp.linalg.vector_norm(pos[:, :, None, :] - pos[:, None, :, :], axis=-1)
 
 
-def follower_self_mask(n_followers: int, device: torch.device | str = "cpu") -> torch.Tensor:
-    """``[F, N]`` bool, True where column j is follower row i itself (``j == i + 1``)."""
-    F = n_followers
-    eye = torch.zeros(F, F + 1, dtype=torch.bool, device=device)
-    eye[torch.arange(F), torch.arange(1, F + 1)] = True
-    return eye
+def follower_self_mask(n_followers: int, device: Any = None, xp: Any = None) -> Array:
+    """``[F, N]`` bool, True where column j is follower row i itself (``j == i + 1``).
+
+    ``xp`` is the array namespace (default torch, through ``array_api_compat``).
+    """
+    xp = xp if xp is not None else _torch_namespace()
+    rows = xp.arange(n_followers, device=device)
+    cols = xp.arange(n_followers + 1, device=device)
+    return cols[None, :] == rows[:, None] + 1
 
 
 SELECT_METHODS = ("sort", "topk", "rank")
 
 
 def select_nearest(
-    d_f: torch.Tensor, in_range: torch.Tensor, n_max: int, method: str = "sort"
-) -> tuple[torch.Tensor, torch.Tensor]:
+    d_f: Array, in_range: Array, n_max: int, method: str = "sort"
+) -> tuple[Array, Array]:
     """The nearest ``n_max`` in-range candidates of each follower, nearest first; equal
     distances in agent-id order.
 
@@ -127,26 +146,31 @@ def select_nearest(
         in_range: ``[B, F, N]`` bool, the candidates (in range and not oneself).
         n_max: slots to fill (at most N).
         method: how, all three giving the same result:
-            ``"sort"`` (default): stable ``torch.sort`` of the distances, out-of-range set
-            to inf, cut to ``n_max``;
-            ``"topk"``: ``torch.topk`` (cheaper when ``n_max`` << N; its order among equal
-            distances is not defined, so ties are not id-ordered with it);
-            ``"rank"``: each candidate's rank counted by pairwise comparison, then scattered
-            to its slot; only elementwise ops, one small reduction and a scatter,
-            O(N^2) per follower, which ``torch.compile`` fuses into plain loops (no sort
-            call), the fastest compiled on a CPU for small N.
+            ``"sort"`` (default): stable argsort of the distances, out-of-range set to inf,
+            cut to ``n_max``;
+            ``"topk"`` (torch only): ``torch.topk`` (cheaper when ``n_max`` << N; its order
+            among equal distances is not defined, so ties are not id-ordered with it);
+            ``"rank"``: each candidate's rank counted by pairwise comparison, then each
+            slot picks the candidate of its rank by a one-hot sum; only elementwise ops
+            and small reductions, O(N^2) per follower, which ``torch.compile`` fuses into
+            plain loops (no sort call), the fastest compiled on a CPU for small N.
 
     Returns:
-        ``near_idx`` ``[B, F, n_max]`` long agent ids (arbitrary where masked) and ``mask``
+        ``near_idx`` ``[B, F, n_max]`` int64 agent ids (arbitrary where masked) and ``mask``
         ``[B, F, n_max]`` bool, True for filled slots (the in-range count, front-filled).
     """
-    slots = torch.arange(n_max, device=d_f.device)
-    mask = slots < in_range.sum(dim=-1, keepdim=True)
+    xp = array_namespace(d_f)
+    dev = device(d_f)
+    slots = xp.arange(n_max, device=dev)
+    count = xp.sum(xp.astype(in_range, xp.int64), axis=-1, keepdims=True)
+    mask = slots < count
     if method == "sort":
-        key = torch.where(in_range, d_f, float("inf"))
-        near_idx = torch.sort(key, dim=-1, stable=True).indices[..., :n_max]
+        key = xp.where(in_range, d_f, xp.inf)
+        near_idx = xp.argsort(key, axis=-1, stable=True)[..., :n_max]
         return near_idx, mask
     if method == "topk":
+        import torch  # noqa: PLC0415 - a torch-only variant
+
         key = torch.where(in_range, d_f, float("inf"))
         near_idx = torch.topk(key, n_max, dim=-1, largest=False, sorted=True).indices
         return near_idx, mask
@@ -154,28 +178,30 @@ def select_nearest(
         raise ValueError(f"select_nearest: unknown method {method!r}, expected one of "
                          f"{SELECT_METHODS}")
     N = d_f.shape[-1]
-    ids = torch.arange(N, device=d_f.device)
+    ids = xp.arange(N, device=dev)
     # Out of range sorts last; a finite sentinel (compiled code may assume finite math).
-    key = torch.where(in_range, d_f, torch.finfo(d_f.dtype).max)
-    kj, kk = key.unsqueeze(-1), key.unsqueeze(-2)  # [..., j, 1], [..., 1, k]
+    key = xp.where(in_range, d_f, xp.finfo(d_f.dtype).max)
+    kj, kk = key[..., :, None], key[..., None, :]  # [..., j, 1], [..., 1, k]
     # k sorts before j: strictly closer, or as close with a lower id (a strict total
     # order, so the ranks are a permutation of 0..N-1).
-    before = torch.where(ids.unsqueeze(0) < ids.unsqueeze(1), kk <= kj, kk < kj)
-    rank = before.sum(dim=-1)  # [B, F, N]
-    by_slot = torch.zeros_like(rank).scatter_(-1, rank, ids.expand_as(rank))
-    return by_slot[..., :n_max], mask
+    before = xp.where(ids[None, :] < ids[:, None], kk <= kj, kk < kj)
+    rank = xp.sum(xp.astype(before, xp.int64), axis=-1)  # [B, F, N]
+    # Slot s holds the one candidate whose rank is s.
+    hit = rank[..., None, :] == slots[:, None]  # [B, F, n_max, N]
+    near_idx = xp.sum(xp.where(hit, ids, 0), axis=-1)
+    return near_idx, mask
 
 
 def measure(
-    pos: torch.Tensor,
-    vel: torch.Tensor,
-    leader_acc: torch.Tensor,
-    link_up: torch.Tensor,
-    offsets_all: torch.Tensor,
+    pos: Array,
+    vel: Array,
+    leader_acc: Array,
+    link_up: Array,
+    offsets_all: Array,
     comm_range: float,
     n_max: int,
-    dist: torch.Tensor | None = None,
-    self_mask: torch.Tensor | None = None,
+    dist: Array | None = None,
+    self_mask: Array | None = None,
     select: str = "sort",
 ) -> Measurements:
     """Build every follower's measurements.
@@ -190,9 +216,11 @@ def measure(
         dist: optional precomputed ``[B, N, N]`` distances.
         self_mask: optional precomputed ``[F, N]`` bool, True at column ``i + 1`` of row
             ``i`` (a follower is not its own neighbour); built here when omitted.
-        select: how the nearest ``n_max`` are chosen, see :func:`select_nearest`. Both
+        select: how the nearest ``n_max`` are chosen, see :func:`select_nearest`. All
             methods give the same neighbours in the same order (up to exact distance ties).
     """
+    xp = array_namespace(pos)
+    dev = device(pos)
     B, N, _ = pos.shape
     F = N - 1
     if dist is None:
@@ -200,33 +228,35 @@ def measure(
     # Followers' rows; candidates are every drone except oneself.
     d_f = dist[:, 1:, :]  # [B, F, N]
     if self_mask is None:
-        self_mask = follower_self_mask(F, pos.device)
+        self_mask = follower_self_mask(F, dev, xp)
     in_range = (d_f <= comm_range) & ~self_mask
     near_idx, mask = select_nearest(d_f, in_range, n_max, select)
 
     # Gathers from tables with one zero row appended (index N), pointed at by the empty
     # slots: the empty slots of nbr_vel and nbr_offset come out zero without a select.
-    pad = torch.where(mask, near_idx, N).reshape(B, F * n_max, 1)
-    zrow = pos.new_zeros(B, 1, 3)
-    p_j = torch.gather(torch.cat([pos, zrow], 1), 1, pad.expand(-1, -1, 3))
-    v_j = torch.gather(torch.cat([vel, zrow], 1), 1, pad.expand(-1, -1, 3))
+    pad = xp.reshape(xp.where(mask, near_idx, N), (B, F * n_max, 1))
+    zrow = xp.zeros((B, 1, 3), dtype=pos.dtype, device=dev)
+    p_j = xp.take_along_axis(xp.concat([pos, zrow], axis=1), pad, axis=1)
+    v_j = xp.take_along_axis(xp.concat([vel, zrow], axis=1), pad, axis=1)
     # rel_off[i, j] = p*_1j - p*_1i for follower i, agent j (row N: zeros); flattened.
-    offsets = offsets_all[1:]
-    rel_off = torch.cat([offsets_all, offsets_all.new_zeros(1, 3)]).unsqueeze(0) - \
-        offsets.unsqueeze(1)
-    rel_off[:, N] = 0.0
-    row = torch.arange(F, device=pos.device).unsqueeze(-1) * (N + 1)  # [F, 1]
-    nbr_offset = rel_off.reshape(F * (N + 1), 3)[(pad.reshape(B, F, n_max) + row)]
-    m3 = mask.unsqueeze(-1).to(pos.dtype)
+    offsets = offsets_all[1:, :]
+    table = xp.concat([offsets_all, xp.zeros((1, 3), dtype=offsets_all.dtype, device=dev)])
+    real = xp.astype(xp.arange(N + 1, device=dev) < N, offsets_all.dtype)[None, :, None]
+    rel_off = (table[None, :, :] - offsets[:, None, :]) * real  # [F, N + 1, 3]
+    row = xp.arange(F, device=dev)[:, None] * (N + 1)  # [F, 1]
+    flat = xp.reshape(xp.reshape(pad, (B, F, n_max)) + row, (-1,))
+    nbr_offset = xp.reshape(xp.take(xp.reshape(rel_off, (F * (N + 1), 3)), flat, axis=0),
+                            (B, F, n_max, 3))
+    m3 = xp.astype(mask[..., None], pos.dtype)
     p_i = pos[:, 1:, :]
-    nbr_rel = (p_j.reshape(B, F, n_max, 3) - p_i.unsqueeze(2)) * m3
-    nbr_vel = v_j.reshape(B, F, n_max, 3)
-    nbr_index = torch.where(mask, near_idx, -1)
+    nbr_rel = (xp.reshape(p_j, (B, F, n_max, 3)) - p_i[:, :, None, :]) * m3
+    nbr_vel = xp.reshape(v_j, (B, F, n_max, 3))
+    nbr_index = xp.where(mask, near_idx, -1)
 
-    l3 = link_up.unsqueeze(-1).to(pos.dtype)
+    l3 = xp.astype(link_up[..., None], pos.dtype)
     leader_rel = (p_i - pos[:, :1, :]) * l3
     leader_vel = vel[:, :1, :] * l3
-    leader_acc_f = leader_acc.unsqueeze(1) * l3
+    leader_acc_f = leader_acc[:, None, :] * l3
     return Measurements(
         ego_vel=vel[:, 1:, :],
         link_up=link_up,
@@ -244,14 +274,17 @@ def measure(
 
 def policy_observation(meas: Measurements, dual_mode: bool = True) -> PolicyObservation:
     """The dual-mode observation of the module docstring, from :class:`Measurements`."""
-    link = meas.link_up.unsqueeze(-1).to(meas.ego_vel.dtype)  # [B, F, 1]
+    xp = array_namespace(meas.ego_vel)
+    dtype = meas.ego_vel.dtype
+    link = xp.astype(meas.link_up[..., None], dtype)  # [B, F, 1]
     slot_err = (meas.leader_rel - meas.offsets) * link
-    self_obs = torch.cat([meas.ego_vel, slot_err, meas.leader_vel * link, link], dim=-1)
+    self_obs = xp.concat([meas.ego_vel, slot_err, meas.leader_vel * link, link], axis=-1)
     mask = meas.nbr_mask
     if dual_mode:
-        mask = mask & ~meas.link_up.unsqueeze(-1)
-    m = mask.unsqueeze(-1).to(meas.nbr_rel.dtype)
+        mask = mask & ~meas.link_up[..., None]
+    m = xp.astype(mask[..., None], meas.nbr_rel.dtype)
     nbr_err = meas.nbr_offset - meas.nbr_rel  # (p_i - p_j) - (p*_i - p*_j)
-    # Masked before the cat (same values): compiled, the cat writes the output directly.
-    nbr = torch.cat([nbr_err * m, meas.nbr_vel * m], dim=-1)
+    # Masked before the concat (same values): compiled, the concat writes the output
+    # directly.
+    nbr = xp.concat([nbr_err * m, meas.nbr_vel * m], axis=-1)
     return PolicyObservation(self_obs, nbr, mask)

@@ -24,9 +24,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import Any
 
-import torch
-from torch.func import jvp
+from array_api_compat import array_namespace
 
 from resform.simulation.scenario import Trajectory
 
@@ -41,72 +41,116 @@ TRAJECTORY_PARAMS: dict[str, dict[str, float]] = {
     "hover": {},
 }
 
-PositionFn = Callable[[torch.Tensor], torch.Tensor]
+PositionFn = Callable[[Any], Any]
 
-
-def _stack(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-    return torch.stack([x, y, z], dim=-1)
+# The square's corners and side directions (unit side, scaled by the side length).
+_CORNERS = ((0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0))
+_DIRS = ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))
 
 
 def position_function(traj: Trajectory) -> PositionFn:
-    """The closed form ``f(t)``: ``t`` of shape ``[T]`` (seconds) -> ``[T, 3]`` (metres)."""
+    """The closed form ``f(t)``: ``t`` of shape ``[T]`` (seconds) -> ``[T, 3]`` (metres).
+
+    Written against the array API (``array_api_compat``): ``t`` may be a torch tensor (the
+    simulator, differentiated by :func:`evaluate`) or a NumPy array (the flight runtime,
+    see :func:`evaluate_numpy`); the result is of the same kind.
+    """
     p = traj.params
-    zero = torch.zeros(())
+
+    def stack(t: Any, x: Any, y: Any, z: Any) -> Any:
+        xp = array_namespace(t)
+        return xp.stack([x, y, z], axis=-1)
+
     if traj.type == "circle":
         r, w = p["radius"], p["omega"]
-        return lambda t: _stack(r * torch.cos(w * t), r * torch.sin(w * t), zero * t)
+
+        def circle(t: Any) -> Any:
+            xp = array_namespace(t)
+            return stack(t, r * xp.cos(w * t), r * xp.sin(w * t), 0.0 * t)
+
+        return circle
     if traj.type in ("line_x", "line_y", "line_z"):
         length, period = p["length"], p["period"]
         axis = "xyz".index(traj.type[-1])
 
-        def line(t: torch.Tensor) -> torch.Tensor:
-            s = 0.5 * length * (1.0 - torch.cos(2.0 * math.pi * t / period))
-            comps = [zero * t, zero * t, zero * t]
+        def line(t: Any) -> Any:
+            xp = array_namespace(t)
+            s = 0.5 * length * (1.0 - xp.cos(2.0 * math.pi * t / period))
+            comps = [0.0 * t, 0.0 * t, 0.0 * t]
             comps[axis] = s
-            return _stack(*comps)
+            return stack(t, *comps)
 
         return line
     if traj.type == "square":
         side, side_time = p["side"], p["side_time"]
-        corners = torch.tensor([[0.0, 0.0], [side, 0.0], [side, side], [0.0, side]])
-        dirs = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
 
-        def square(t: torch.Tensor) -> torch.Tensor:
+        def square(t: Any) -> Any:
+            xp = array_namespace(t)
             u = t / side_time
-            k = torch.floor(u.detach()).long() % 4
-            frac = u - torch.floor(u.detach())
-            s = frac - torch.sin(2.0 * math.pi * frac) / (2.0 * math.pi)
-            xy = corners[k] + side * s.unsqueeze(-1) * dirs[k]
-            return _stack(xy[..., 0], xy[..., 1], zero * t)
+            whole = xp.floor(u)  # piecewise constant: no derivative flows through it
+            k = xp.astype(whole, xp.int64) % 4
+            frac = u - whole
+            s = frac - xp.sin(2.0 * math.pi * frac) / (2.0 * math.pi)
+            corners = xp.asarray(_CORNERS, dtype=t.dtype, device=t.device) * side
+            dirs = xp.asarray(_DIRS, dtype=t.dtype, device=t.device)
+            ck, dk = xp.take(corners, k, axis=0), xp.take(dirs, k, axis=0)
+            xy = ck + side * s[..., None] * dk
+            return stack(t, xy[..., 0], xy[..., 1], 0.0 * t)
 
         return square
     if traj.type == "figure_eight":
         a, w = p["scale"], p["omega"]
-        return lambda t: _stack(a * torch.sin(w * t), a * torch.cos(0.5 * w * t), zero * t)
+
+        def figure_eight(t: Any) -> Any:
+            xp = array_namespace(t)
+            return stack(t, a * xp.sin(w * t), a * xp.cos(0.5 * w * t), 0.0 * t)
+
+        return figure_eight
     if traj.type == "lemniscate":
         a, w = p["scale"], p["omega"]
 
-        def lemniscate(t: torch.Tensor) -> torch.Tensor:
-            c, s = torch.cos(w * t), torch.sin(w * t)
+        def lemniscate(t: Any) -> Any:
+            xp = array_namespace(t)
+            c, s = xp.cos(w * t), xp.sin(w * t)
             d = 1.0 + s * s
-            return _stack(a * c / d, a * c * s / d, a * c)
+            return stack(t, a * c / d, a * c * s / d, a * c)
 
         return lemniscate
     if traj.type == "hover":
-        return lambda t: _stack(zero * t, zero * t, zero * t)
+        return lambda t: stack(t, 0.0 * t, 0.0 * t, 0.0 * t)
     raise ValueError(f"unknown trajectory type {traj.type!r}")
 
 
-def evaluate(traj: Trajectory, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def evaluate_numpy(traj: Trajectory, t: Any, h: float = 1e-3) -> tuple[Any, Any, Any]:
+    """Position, velocity and acceleration from NumPy alone (no torch): the same closed
+    form as :func:`evaluate`, derivatives by central differences of step ``h`` in float64
+    (errors below 1e-5 m/s and 1e-3 m/s^2 for the pool's trajectories, the latter at the
+    square's corners where the jerk jumps; tested against :func:`evaluate`). Used by the
+    flight runtime, which must run without torch.
+
+    Shapes: t ``[T]`` seconds. Returns three ``[T, 3]`` float64 arrays.
+    """
+    import numpy as np  # noqa: PLC0415
+
+    f = position_function(traj)
+    t = np.asarray(t, dtype=np.float64)
+    p0, p_plus, p_minus = f(t), f(t + h), f(t - h)
+    return p0, (p_plus - p_minus) / (2.0 * h), (p_plus - 2.0 * p0 + p_minus) / (h * h)
+
+
+def evaluate(traj: Trajectory, t: Any) -> tuple[Any, Any, Any]:
     """Position, velocity and acceleration of ``f`` at times ``t``.
 
     Shapes:
         t: ``[T]`` float64 or float32 seconds. Returns three ``[T, 3]`` tensors.
     """
+    import torch  # noqa: PLC0415 - the simulator's path; the flight runtime has its own
+    from torch.func import jvp  # noqa: PLC0415
+
     f = position_function(traj)
     ones = torch.ones_like(t)
 
-    def vel_fn(tt: torch.Tensor) -> torch.Tensor:
+    def vel_fn(tt: Any) -> Any:
         return jvp(f, (tt,), (ones,))[1]
 
     pos, vel = jvp(f, (t,), (ones,))
@@ -114,15 +158,18 @@ def evaluate(traj: Trajectory, t: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     return pos, vel, acc
 
 
-def reference_table(trajs: tuple[Trajectory, ...], dt: float, steps: int) -> torch.Tensor:
+def reference_table(trajs: tuple[Trajectory, ...], dt: float, steps: int) -> Any:
     """Precomputed, zero-based references for every trajectory at every step.
 
     The simulator gathers from this table instead of evaluating trig per step, which keeps
     the hot loop short whatever the trajectory type.
 
     Returns:
-        ``[K, steps + 1, 9]`` float32: ``f(t) - f(0)``, ``f'(t)``, ``f''(t)`` at ``t = k dt``.
+        ``[K, steps + 1, 9]`` float32 torch tensor: ``f(t) - f(0)``, ``f'(t)``, ``f''(t)``
+        at ``t = k dt``.
     """
+    import torch  # noqa: PLC0415
+
     t = torch.arange(steps + 1, dtype=torch.float64) * dt
     rows = []
     for traj in trajs:
