@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from resform.evaluation.rollout import run_episodes
@@ -41,3 +42,23 @@ def test_ppo_gat_learns_to_close_the_formation(tmp_path):
     # Untrained: ~0.84 m (spawn errors, drifting). Trained: ~0.28 m when this was written.
     assert after["formation_error"] < 0.5 * before["formation_error"], (before, after)
     assert after["formation_error"] < 0.4
+
+
+def test_seed_selection_uses_the_end_of_the_training_log(tmp_path):
+    from resform.learning.retrain import final_training_error, select_seed
+
+    def log(name, errs):
+        p = tmp_path / name
+        p.write_text("update,episode_formation_error\n" +
+                     "".join(f"{k},{e}\n" for k, e in enumerate(errs)))
+        return p
+
+    # seed 1 is best early but worst at the end; nan rows (no finished episode) are skipped
+    a = log("a.csv", [0.9] * 18 + [0.30, 0.20])
+    b = log("b.csv", [0.1] * 18 + [0.50, float("nan")])
+    c = log("c.csv", [float("nan")] * 20)
+    assert final_training_error(a) == pytest.approx(0.25)
+    assert final_training_error(b) == pytest.approx(0.50)
+    assert final_training_error(c) == float("inf")
+    assert select_seed({0: b, 1: a, 2: c}) == 1
+    assert select_seed({0: a, 1: log("d.csv", [0.9] * 18 + [0.30, 0.20])}) == 0  # tie

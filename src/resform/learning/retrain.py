@@ -2,13 +2,20 @@
 
 ``resform reproduce --train`` and ``scripts/make_shipped_policies.py`` both call
 :func:`retrain_all`; a policy directory gets ``policy.safetensors`` (seed 0's final
-weights), one ``train_log_seed<k>.csv`` per seed (the reward curves), and ``meta.json``
-with the exact command, seeds, configs and wall times.
+weights of the seed :func:`select_seed` picks), one ``train_log_seed<k>.csv`` per seed (the
+reward curves), and ``meta.json`` with the exact command, seeds, configs, wall times and
+the selection.
+
+Seed selection uses training data only (never the evaluation missions): the seed whose
+logged episode formation error, averaged over the last 10 % of its training log, is
+lowest. The same rule for every algorithm.
 """
 
 from __future__ import annotations
 
+import csv
 import json
+import math
 import shutil
 import time
 from dataclasses import replace
@@ -54,6 +61,22 @@ def train_one(name: str, cfg: PPOConfig | SACConfig, run: Path, progress: bool) 
     return time.perf_counter() - t0
 
 
+def final_training_error(log: Path, tail: float = 0.1) -> float:
+    """Mean ``episode_formation_error`` over the last ``tail`` fraction of a training log's
+    rows (``inf`` when the log has no finished episode there)."""
+    with open(log, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    vals = [float(r["episode_formation_error"]) for r in rows[-max(1, int(len(rows) * tail)):]
+            if r.get("episode_formation_error") not in (None, "", "nan")]
+    vals = [v for v in vals if math.isfinite(v)]
+    return sum(vals) / len(vals) if vals else math.inf
+
+
+def select_seed(logs: dict[int, Path]) -> int:
+    """The seed with the lowest :func:`final_training_error` (ties: the lowest seed)."""
+    return min(sorted(logs), key=lambda s: final_training_error(logs[s]))
+
+
 def retrain_all(root: Path, seeds: int = 3, names: tuple[str, ...] = ("gat", "ppo", "sac"),
                 progress: bool = True, command: str = "resform reproduce --train"
                 ) -> dict[str, Path]:
@@ -72,10 +95,16 @@ def retrain_all(root: Path, seeds: int = 3, names: tuple[str, ...] = ("gat", "pp
             shutil.copyfile(run / "train_log.csv", pdir / f"train_log_seed{seed}.csv")
             runs.append({"seed": seed, "run_dir": str(run), "wall_s": round(wall, 1),
                          "config": config_to_dict(cfg)})
-        shutil.copyfile(root / "runs" / f"{name}_seed0" / "final" / "policy.safetensors",
+        logs = {r["seed"]: Path(r["run_dir"]) / "train_log.csv" for r in runs}
+        best = select_seed(logs)
+        shutil.copyfile(root / "runs" / f"{name}_seed{best}" / "final" / "policy.safetensors",
                         pdir / "policy.safetensors")
         (pdir / "meta.json").write_text(json.dumps(
-            {"name": name, "command": command, "weights_from_seed": 0, "runs": runs},
-            indent=1))
+            {"name": name, "command": command, "weights_from_seed": best,
+             "seed_selection": "lowest mean training episode formation error over the last "
+                               "10% of the training log (training data only)",
+             "final_training_error": {s: round(final_training_error(p), 4)
+                                      for s, p in logs.items()},
+             "runs": runs}, indent=1))
         out[name] = pdir
     return out
