@@ -5,14 +5,14 @@ phase, the paper's five-drone config) on poses of the formation moving along its
 (2 mm noise), built outside the timed path as NatNet's receiver thread builds them: pose
 read, staleness and safety checks
 (poses, geofence), velocity estimate, the leader law, the followers' observation with the
-training code (``under_attack`` + ``measure`` + ``policy_observation``, torch, batch 1),
-the ONNX policy (onnxruntime, one thread), limits, heading hold and the body-frame
+training code (``under_attack`` + ``measure`` + ``policy_observation``, on NumPy arrays,
+batch 1), the ONNX policy (onnxruntime, one thread), limits, heading hold and the body-frame
 conversion. No network (dry run: nothing is sent); the log write after the commands is
-timed separately. torch uses one thread.
+timed separately. torch is not imported (the runtime does not need it).
 
 Reported: p50 / p99 of the tick's compute (``FlightRuntime.tick_compute_s``: from reading
 the poses to the commands being ready), of the whole tick including the log record, and
-the share of the torch observation code and of onnxruntime (timed in isolation on the same
+the share of the observation code and of onnxruntime (timed in isolation on the same
 inputs).
 
     python benchmarks/flight_latency.py [--ticks 5000] [--policy gat|PATH.onnx] [--json FILE]
@@ -30,7 +30,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 
 def _pct(x: list[float]) -> dict[str, float]:
@@ -48,14 +47,13 @@ def main(argv: list[str] | None = None) -> int:
                          "shipped, else a linear test policy)")
     ap.add_argument("--json", help="write {p50_ms, p99_ms, ...} here")
     args = ap.parse_args(argv)
-    torch.set_num_threads(1)
 
     from resform.deployment.flight import FlightRuntime, OnnxPolicy, resolve_policy_onnx
     from resform.deployment.flight_config import load_flight_config
     from resform.deployment.flight_log import FlightLogWriter
     from resform.deployment.mocap import Pose, PoseSource
     from resform.deployment.safety import DroneStatus
-    from resform.learning.policies import shipped_policy_names
+    from resform.learning.locate import shipped_policy_names
 
     tmp = Path(tempfile.mkdtemp(prefix="flight_latency_"))
     source = args.policy
@@ -139,17 +137,16 @@ def main(argv: list[str] | None = None) -> int:
     from resform.simulation.observation import measure, policy_observation, under_attack
 
     def observation() -> None:
-        p = torch.from_numpy(pos.astype(np.float32)).unsqueeze(0)
-        v = torch.from_numpy(vel.astype(np.float32)).unsqueeze(0)
-        with torch.no_grad():
-            up = ~under_attack(p[:, 1:], ctl.att_pos, ctl.att_range, ctl.att_targets)
-            m = measure(p, v, torch.zeros(1, 3), up, ctl.offsets_all, cfg.comm_range,
-                        ctl.n_meas, self_mask=ctl.self_mask)
-            policy_observation(m, dual_mode=True)
+        p = pos.astype(np.float32)[None]
+        v = vel.astype(np.float32)[None]
+        up = ~under_attack(p[:, 1:], ctl.att_pos, ctl.att_range, ctl.att_targets)
+        m = measure(p, v, np.zeros((1, 3), np.float32), up, ctl.offsets_all, cfg.comm_range,
+                    ctl.n_meas, self_mask=ctl.self_mask)
+        policy_observation(m, dual_mode=True)
 
     out = ctl.step(pos, vel, usable, pos[0], z, z)
     parts = {}
-    for name, fn in (("observation_torch", observation),
+    for name, fn in (("observation", observation),
                      ("onnx", lambda: policy(out.self_obs, out.nbr_obs, out.nbr_mask))):
         ts = []
         for _ in range(args.warmup):
@@ -165,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     res = {**_pct(compute), "with_log": _pct(whole), "parts": parts,
            "share_of_p50": {k: v["p50_ms"] / _pct(compute)["p50_ms"] for k, v in parts.items()},
            "ticks": args.ticks, "drones": rt.n, "policy": source,
-           "onnx_n_max": policy.n_max, "torch_threads": torch.get_num_threads(),
+           "onnx_n_max": policy.n_max, "torch_imported": "torch" in sys.modules,
            "onnx_threads": 1, "overrun_budget_ms": 1e3 / cfg.control.control_hz,
            "load": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
     print(f"pose -> commands, {rt.n} drones, {args.ticks} ticks, policy {source}: "

@@ -41,7 +41,8 @@ def _complete_run_matches(run: Path, cfg: PPOConfig | SACConfig) -> bool:
     """A finished run with the same config (``threads`` aside) is reused, not retrained."""
     if not (run / "final" / "policy.safetensors").is_file() or not (run / "config.json").is_file():
         return False
-    saved = json.loads((run / "config.json").read_text())
+    # fields added after the run was made count as their defaults
+    saved = {**config_to_dict(type(cfg)()), **json.loads((run / "config.json").read_text())}
     want = config_to_dict(cfg)
     saved.pop("threads", None)
     want.pop("threads", None)
