@@ -185,3 +185,30 @@ def test_per_group_init_bounds():
     w = layer.weight.detach()
     assert w[:, :10].abs().max() <= 1 / 10**0.5 and w[:, :10].abs().max() > 0.9 / 10**0.5
     assert w[:, 10:].abs().max() <= 1 / 64**0.5 and w[:, 10:].abs().max() > 0.9 / 64**0.5
+
+
+def test_fill_fusion_only_touches_jammed_rows():
+    """``fuse = "fill"``: with the link up the actor is the concat actor with the same
+    weights; on a jammed row the blanked link fields are the readout of the encoder."""
+    from resform.learning.networks import Actor
+
+    torch.manual_seed(0)
+    fill = Actor("gat", 6, normalize=False, fuse="fill")
+    concat = Actor("gat", 6, normalize=False, fuse="concat")
+    concat.load_state_dict({k: v for k, v in fill.state_dict().items() if "fill" not in k})
+    so = torch.randn(6, 10)
+    so[:, 9] = torch.tensor([1.0, 0.0, 1.0, 0.0, 1.0, 0.0])
+    jammed = so[:, 9] == 0
+    so[jammed, 3:9] = 0.0
+    nb = torch.randn(6, 6, 6)
+    mask = torch.rand(6, 6) < 0.6
+    mask[~jammed] = False  # dual mode
+    mask[3, :2] = True
+    with torch.no_grad():
+        assert torch.equal(fill(so, nb, mask)[~jammed], concat(so, nb, mask)[~jammed])
+        # jammed: concat on o1 with the link fields set to F s' gives the same action
+        enc = fill.net.encoder(so, nb, mask)
+        so_filled = so.clone()
+        so_filled[:, 3:9] = fill.net.fill(enc)
+        want = torch.tanh(concat.net.trunk(torch.cat([so_filled, enc], -1)))
+        torch.testing.assert_close(fill(so, nb, mask)[jammed], want[jammed])

@@ -46,6 +46,9 @@ class PPOConfig:
                          "option; on, see docs/design.md)")
     init_log_std: float = _f(math.log(1.0 / 3.0), "initial log-std of the Gaussian policy "
                              "(ML-Agents' std 1 on its [-3, 3] action scale)")
+    fuse: str = _f("concat", "how the encoder output meets o1: concat (the paper's "
+                   "MLP(o1 || s')) | fill (a jammed follower's blanked link fields are "
+                   "replaced by a learned readout of s'; ours)")
     norm_groups: str = _f("axis", "normaliser statistics per column (axis) or shared by the "
                           "three axes of each vector (vector, ours)")
     encoder_dim: int = _f(0, "width of the attention encoders (0: 64 for the GAT, 128 for "
@@ -112,3 +115,9 @@ def config_from_dict(cls: type, d: dict) -> Any:
 
 def config_to_dict(cfg: Any) -> dict:
     return asdict(cfg)
+
+
+def net_options(cfg: PPOConfig) -> dict[str, Any]:
+    """The actor/critic network options of a PPO config (see ``EncodedMLP``)."""
+    return {"input_init": cfg.input_init, "encoder_dim": cfg.encoder_dim,
+            "norm_groups": cfg.norm_groups, "fuse": cfg.fuse}

@@ -12,6 +12,7 @@ actor mean ``[..., 4]``; critic value ``[...]``.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 from torch import nn
@@ -100,14 +101,36 @@ class RunningNorm(nn.Module):
         return ((x - self.mean) / torch.sqrt(self.var + 1e-6)).clamp(-self.clip, self.clip)
 
 
+#: o1 columns that come over the leader link (slot error, leader velocity) and the link
+#: flag (docs/observation.md).
+LINK_FIELDS = slice(3, 9)
+LINK_FLAG = 9
+FUSE_MODES = ("concat", "fill")
+
+
 class EncodedMLP(nn.Module):
     """``MLP(o1 || encoder(o1, o2, mask))`` on normalised inputs (identity until updated,
-    and always when ``normalize`` is False)."""
+    and always when ``normalize`` is False).
+
+    ``fuse`` (how s' meets o1):
+        ``"concat"``: the paper's ``MLP(o1 || s')``.
+        ``"fill"`` (ours): ``MLP(o1' || s')`` where, on a jammed follower, the blanked
+        link fields of o1 (slot error, leader velocity) are replaced by a learned linear
+        readout ``F s'`` of the encoder output (a neighbour-based estimate of them). The
+        function class is the concat one (the first layer stays linear in s'); what
+        changes is that the first layer's weights on the estimate are the weights it uses
+        on the link's own values, so the jammed mode trains the normal-mode controller
+        instead of a second one beside it. Shapes as the concat.
+    """
 
     def __init__(self, encoder: str, n_max: int, out_dim: int, hidden: int = 256,
                  normalize: bool = True, input_init: str = "joint",
-                 encoder_dim: int = 0, norm_groups: str = "axis") -> None:
+                 encoder_dim: int = 0, norm_groups: str = "axis",
+                 fuse: str = "concat") -> None:
         super().__init__()
+        if fuse not in FUSE_MODES:
+            raise ValueError(f"fuse must be one of {FUSE_MODES}, not {fuse!r}")
+        self.fuse = fuse
         self.normalize = normalize
         if norm_groups not in ("axis", "vector"):
             raise ValueError(f"norm_groups must be 'axis' or 'vector', not {norm_groups!r}")
@@ -120,6 +143,8 @@ class EncodedMLP(nn.Module):
             per_group_init(self.trunk[0], OBS_SELF_DIM)
         elif input_init != "joint":
             raise ValueError(f"input_init must be 'joint' or 'per-group', not {input_init!r}")
+        n_link = LINK_FIELDS.stop - LINK_FIELDS.start
+        self.fill = nn.Linear(self.encoder.out_dim, n_link) if fuse == "fill" else None
 
     def update_normalizer(self, self_obs: torch.Tensor, nbr: torch.Tensor,
                           mask: torch.Tensor) -> None:
@@ -129,10 +154,17 @@ class EncodedMLP(nn.Module):
 
     def forward(self, self_obs: torch.Tensor, nbr: torch.Tensor,
                 mask: torch.Tensor) -> torch.Tensor:
+        link = self_obs[..., LINK_FLAG:LINK_FLAG + 1]  # raw 1 / 0, before normalisation
         if self.normalize:
             self_obs = self.norm_self(self_obs)
             nbr = self.norm_nbr(nbr) * mask.unsqueeze(-1).to(nbr.dtype)
-        return self.trunk(torch.cat([self_obs, self.encoder(self_obs, nbr, mask)], dim=-1))
+        enc = self.encoder(self_obs, nbr, mask)
+        if self.fill is not None:
+            est = self.fill(enc)
+            filled = link * self_obs[..., LINK_FIELDS] + (1.0 - link) * est
+            self_obs = torch.cat([self_obs[..., :LINK_FIELDS.start], filled,
+                                  self_obs[..., LINK_FIELDS.stop:]], dim=-1)
+        return self.trunk(torch.cat([self_obs, enc], dim=-1))
 
 
 class Actor(nn.Module):
@@ -140,11 +172,11 @@ class Actor(nn.Module):
 
     def __init__(self, encoder: str, n_max: int, hidden: int = 256,
                  init_log_std: float = math.log(1.0 / 3.0), normalize: bool = False,
-                 input_init: str = "joint", encoder_dim: int = 0,
-                 norm_groups: str = "axis") -> None:
+                 **net_options: Any) -> None:
+        """``net_options``: the :class:`EncodedMLP` options (input_init, encoder_dim,
+        norm_groups, fuse)."""
         super().__init__()
-        self.net = EncodedMLP(encoder, n_max, ACTION_DIM, hidden, normalize, input_init,
-                              encoder_dim, norm_groups)
+        self.net = EncodedMLP(encoder, n_max, ACTION_DIM, hidden, normalize, **net_options)
         self.log_std = nn.Parameter(torch.full((ACTION_DIM,), float(init_log_std)))
 
     def forward(self, self_obs: torch.Tensor, nbr: torch.Tensor,
@@ -162,11 +194,9 @@ class Critic(nn.Module):
     """State-value function with the actor's trunk shape and one output."""
 
     def __init__(self, encoder: str, n_max: int, hidden: int = 256,
-                 normalize: bool = False, input_init: str = "joint",
-                 encoder_dim: int = 0, norm_groups: str = "axis") -> None:
+                 normalize: bool = False, **net_options: Any) -> None:
         super().__init__()
-        self.net = EncodedMLP(encoder, n_max, 1, hidden, normalize, input_init, encoder_dim,
-                              norm_groups)
+        self.net = EncodedMLP(encoder, n_max, 1, hidden, normalize, **net_options)
 
     def forward(self, self_obs: torch.Tensor, nbr: torch.Tensor,
                 mask: torch.Tensor) -> torch.Tensor:

@@ -47,7 +47,7 @@ from resform.learning.checkpoint import (
     restore_optimizer,
     save_checkpoint,
 )
-from resform.learning.config import PPOConfig, config_from_dict, config_to_dict
+from resform.learning.config import PPOConfig, config_from_dict, config_to_dict, net_options
 from resform.learning.networks import Actor, Critic
 from resform.simulation.core import SimParams, SimState, StepOutput, reset, step
 from resform.simulation.observation import PolicyObservation
@@ -334,7 +334,7 @@ class Trainer:
     def policy_meta(self) -> dict[str, str]:
         return {"algo": "ppo", "encoder": self.cfg.encoder,
                 "n_max": str(self.params.scenario.n_max), "hidden": str(self.cfg.hidden),
-                "encoder_dim": str(self.cfg.encoder_dim),
+                "encoder_dim": str(self.cfg.encoder_dim), "fuse": self.cfg.fuse,
                 "decision_period": str(self.cfg.decision_period),
                 "normalize": str(int(self.cfg.normalize)),
                 "v_max": str(self.params.scenario.dynamics.v_max),
@@ -374,10 +374,10 @@ def build_trainer(cfg: PPOConfig) -> Trainer:
     scen = load_scenario(cfg.scenario)
     params = SimParams.from_scenario(scen)
     torch.manual_seed(cfg.seed)
-    actor = Actor(cfg.encoder, scen.n_max, cfg.hidden, cfg.init_log_std, cfg.normalize,
-                  cfg.input_init, cfg.encoder_dim, cfg.norm_groups)
+    net = net_options(cfg)
+    actor = Actor(cfg.encoder, scen.n_max, cfg.hidden, cfg.init_log_std, cfg.normalize, **net)
     critic = Critic(cfg.critic_encoder or cfg.encoder, scen.n_max, cfg.hidden, cfg.normalize,
-                    cfg.input_init, cfg.encoder_dim, cfg.norm_groups)
+                    **net)
     opt = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()), lr=cfg.lr)
     return Trainer(cfg, params, actor, critic, opt,
                    torch.Generator().manual_seed(cfg.seed),
