@@ -61,3 +61,27 @@ def test_schedules_and_checkpoint_spacing():
     ck = checkpoint_updates(245, 10)
     assert len(ck) == 10 and max(ck) == 245
     assert checkpoint_updates(3, 10) == {1, 2, 3}
+
+
+def test_attack_curriculum_scales_the_target_draw():
+    """``attack_ramp``: no attacked episode at the start, the scenario's rate once the ramp
+    is over; the random draws (spawns) do not depend on the scale."""
+    from resform.learning.config import PPOConfig
+    from resform.learning.ppo import build_trainer
+    from resform.simulation.core import SimParams, reset
+    from resform.simulation.scenario import load_scenario
+
+    params = SimParams.from_scenario(load_scenario("train"))
+    off = reset(params, 64, torch.Generator().manual_seed(1), attack_scale=0.0)
+    full = reset(params, 64, torch.Generator().manual_seed(1))
+    half = reset(params, 64, torch.Generator().manual_seed(1), attack_scale=0.5)
+    assert not off.state.attacker_targets.any() and full.state.attacker_targets.any()
+    assert torch.equal(off.state.pos, full.state.pos)
+    assert (half.state.attacker_targets <= full.state.attacker_targets).all()
+    tr = build_trainer(PPOConfig(total_steps=200_000, attack_ramp=0.5, n_envs=2, horizon=8))
+    assert tr.attack_scale() == 0.0
+    tr.update = tr.n_updates // 4
+    assert tr.attack_scale() == pytest.approx(0.5, abs=0.05)
+    tr.update = tr.n_updates
+    assert tr.attack_scale() == 1.0
+    assert build_trainer(PPOConfig(total_steps=200_000, n_envs=2, horizon=8)).attack_scale() == 1.0

@@ -46,6 +46,9 @@ class PPOConfig:
                          "option; on, see docs/design.md)")
     init_log_std: float = _f(math.log(1.0 / 3.0), "initial log-std of the Gaussian policy "
                              "(ML-Agents' std 1 on its [-3, 3] action scale)")
+    attack_ramp: float = _f(0.0, "attack curriculum: the attackers' per-episode target "
+                            "probability ramps linearly from 0 to its scenario value over "
+                            "this fraction of training; 0 = no curriculum (ours)")
     fuse: str = _f("concat", "how the encoder output meets o1: concat (the paper's "
                    "MLP(o1 || s')) | fill (a jammed follower's blanked link fields are "
                    "replaced by a learned readout of s'; ours)")

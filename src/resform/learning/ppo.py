@@ -198,8 +198,17 @@ class Trainer:
 
     # -- environment -----------------------------------------------------------------
 
+    def attack_scale(self) -> float:
+        """Curriculum factor on the attackers' target probability: ramps linearly from 0
+        to 1 over the first ``attack_ramp`` of training (1 throughout when it is 0)."""
+        ramp = self.cfg.attack_ramp
+        if ramp <= 0.0:
+            return 1.0
+        return min(1.0, self.steps_done / (ramp * max(self.cfg.total_steps, 1)))
+
     def _reset_envs(self) -> None:
-        self.out = reset(self.params, self.cfg.n_envs, self.sim_gen)
+        self.out = reset(self.params, self.cfg.n_envs, self.sim_gen,
+                         attack_scale=self.attack_scale())
         B, F = self.cfg.n_envs, self.n_followers
         self.ep_return = torch.zeros(B, F)
         self.ep_error = torch.zeros(B, F)
