@@ -436,6 +436,8 @@ class FlightRuntime:
         self.log_path = Path(log_path) if log_path is not None else self._default_log_path()
         self.safety = SafetyMonitor(self.names, cfg.limits, on_event=self._on_event)
         self.links: dict[str, DroneLink] = {}
+        #: (drone index, link) of links that take the optional pose hooks (a Crazyflie)
+        self._pose_links: list[tuple[int, Any]] = []
         self.fakes: dict[str, Any] = {}
         self.mocap: PoseSource | None = None
         self._owned: list[Callable[[], None]] = []
@@ -547,10 +549,23 @@ class FlightRuntime:
             if missing:
                 raise FlightError(f"no link given for {missing}")
             self.links = {nm: self._given_links[nm] for nm in self.names}
+            self._pose_links = _pose_hook_links(self.links, self.names)
             return
-        swarm = self._swarm()
+        swarm = None  # the Tellos' shared socket, opened for the first Tello
         t = self.cfg.tello
+        lim = self.cfg.limits
         for d in self.cfg.drones:
+            if d.link == "crazyflie":
+                from resform.deployment.crazyflie import CrazyflieLink
+
+                link: DroneLink = CrazyflieLink(
+                    str(d.uri), takeoff_height=lim.takeoff_height, v_max=lim.v_max,
+                    yaw_rate_max=lim.yaw_rate_max, name=d.name)
+                self.links[d.name] = link
+                self._owned.append(link.close)
+                continue
+            if swarm is None:
+                swarm = self._swarm()
             ip, port = self.fakes[d.name].address if d.name in self.fakes else (d.ip, d.port)
             link = swarm.link(ip, port, rc_gain=d.rc_gain or t.rc_gain,
                               yaw_gain=d.yaw_gain or t.yaw_gain,
@@ -559,6 +574,7 @@ class FlightRuntime:
                               retries=t.retries, alive_timeout=t.alive_timeout, name=d.name)
             self.links[d.name] = link
             self._owned.append(link.close)
+        self._pose_links = _pose_hook_links(self.links, self.names)
 
     def _make_mocap(self) -> None:
         if self._given_source is not None:  # started here (idempotent), never stopped here
@@ -957,6 +973,10 @@ class FlightRuntime:
         # -- send --
         #: seconds from reading the poses to the commands being ready (benchmarks)
         self.tick_compute_s = time.perf_counter() - t_start
+        for i, link in self._pose_links:  # Crazyflies: this tick's yaw, fresh mocap position
+            link.set_yaw(float(self.yaw[i]))
+            if self.usable[i]:
+                link.send_external_position(*(float(v) for v in self.pos[i]))
         sent: list[list[float] | None] = [None] * n
         for i, nm in enumerate(self.names):
             if modes[i] == "none":
@@ -1007,6 +1027,17 @@ class FlightRuntime:
                     self._info("landed", i, "seen on the floor by the mocap")
             else:
                 self._still_since[i] = None
+
+
+def _pose_hook_links(links: Mapping[str, Any], names: list[str]) -> list[tuple[int, Any]]:
+    """The links whose class overrides :class:`DroneLink`'s no-op pose hooks."""
+    out = []
+    for i, nm in enumerate(names):
+        cls = type(links[nm])
+        if any(getattr(cls, h, None) not in (None, getattr(DroneLink, h))
+               for h in ("set_yaw", "send_external_position")):
+            out.append((i, links[nm]))
+    return out
 
 
 def make_pose_source(cfg: FlightConfig,

@@ -25,6 +25,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, NoReturn
 
+from resform.deployment.crazyflie import URI_SCHEMES
 from resform.simulation import fields
 from resform.simulation.scenario import TRAJECTORY_TYPES, Trajectory
 
@@ -43,7 +44,7 @@ __all__ = [
     "validate_flight_dict",
 ]
 
-LINK_TYPES = ("tello", "fake_tello")
+LINK_TYPES = ("tello", "fake_tello", "crazyflie")
 MOCAP_KINDS = ("natnet", "simulated")
 VELOCITY_SOURCES = ("mocap", "command")
 
@@ -61,7 +62,9 @@ class FlightConfigError(ValueError):
 class DroneConfig:
     """One vehicle. ``rc_gain`` / ``yaw_gain`` / ``vz_gain`` override ``[tello]`` per drone
     (calibrate each Tello). ``start`` is the spawn pose ``(x, y, z, yaw)`` of a
-    ``fake_tello`` (simulated hardware on loopback); ignored for a real one."""
+    ``fake_tello`` (simulated hardware on loopback); ignored for a real one. A
+    ``crazyflie`` is addressed by its cflib ``uri`` (``radio://0/80/2M/E7E7E7E7E7``); its
+    ``ip`` is optional and unused (``""`` when not given), as are ``port`` and the rc gains."""
 
     name: str
     role: str
@@ -75,6 +78,7 @@ class DroneConfig:
     yaw_gain: float | None = None
     vz_gain: float | None = None
     start: tuple[float, float, float, float] | None = None
+    uri: str | None = None
 
 
 @dataclass(frozen=True)
@@ -292,6 +296,15 @@ def _port(d: dict, key: str, prefix: str, default: Any = ..., *, allow_zero: boo
     return _int(d, key, prefix, default, minimum=0 if allow_zero else 1, maximum=65535)
 
 
+def _uri(d: dict, key: str, prefix: str) -> str:
+    s = _str(d, key, prefix)
+    scheme = s.split("://", 1)[0] + "://"
+    if scheme not in URI_SCHEMES or len(s) == len(scheme) or any(c.isspace() for c in s):
+        _fail(f"{prefix}{key}", f"expected a Crazyflie URI starting with "
+              f"{', '.join(URI_SCHEMES)} (e.g. \"radio://0/80/2M/E7E7E7E7E7\"), got {s!r}")
+    return s
+
+
 # --------------------------------------------------------------------------------------------
 # sections
 # --------------------------------------------------------------------------------------------
@@ -315,7 +328,7 @@ def _trajectory(d: Any, path: str) -> Trajectory:
 
 
 _DRONE_KEYS = {"name", "role", "order", "link", "ip", "port", "rigid_body", "rigid_body_id",
-               "rc_gain", "yaw_gain", "vz_gain", "start"}
+               "rc_gain", "yaw_gain", "vz_gain", "start", "uri"}
 
 
 def _drone(d: Any, k: int) -> DroneConfig:
@@ -331,7 +344,18 @@ def _drone(d: Any, k: int) -> DroneConfig:
     if role == "follower" and order < 1:
         _fail(f"{p}order", f"a follower's order must be >= 1 (its formation slot), got {order}")
     link = _str(d, "link", p, "tello", choices=LINK_TYPES)
-    ip = _ipv4(d, "ip", p)
+    uri = None
+    if link == "crazyflie":
+        if "uri" not in d:
+            if "ip" in d:  # a Tello's fields: the link type is the likely mistake
+                _fail(f"{p}link", "a crazyflie is addressed by uri = \"radio://...\", not by "
+                      "ip (uri missing; is this drone a tello?)")
+            _fail(f"{p}uri", "missing (required for link = \"crazyflie\", e.g. "
+                  "\"radio://0/80/2M/E7E7E7E7E7\")")
+        uri = _uri(d, "uri", p)
+    elif "uri" in d:
+        _fail(f"{p}uri", f"only a crazyflie has a uri (a {link} is addressed by ip and port)")
+    ip = _ipv4(d, "ip", p) if link != "crazyflie" or "ip" in d else ""
     if link == "fake_tello" and not ipaddress.IPv4Address(ip).is_loopback:
         _fail(f"{p}ip", f"a fake_tello must be on loopback 127.0.0.0/8, got {ip}")
     port = _port(d, "port", p, 8889, allow_zero=link == "fake_tello")  # fake: 0 = any free
@@ -346,7 +370,7 @@ def _drone(d: Any, k: int) -> DroneConfig:
         start = _vec(d["start"], f"{p}start", 4)
     return DroneConfig(name=name, role=role, order=order, link=link, ip=ip, port=port,
                        rigid_body=rb, rigid_body_id=rb_id, start=start,  # type: ignore[arg-type]
-                       **gains)
+                       uri=uri, **gains)
 
 
 def _limits(d: dict) -> LimitsConfig:
@@ -501,7 +525,7 @@ def validate_flight_dict(raw: Any, *, name: str = "flight", source: str = "") ->
         _fail("drones", "expected a non-empty list of [[drones]] tables")
     drones = [_drone(d, k) for k, d in enumerate(drones_raw)]
     for field_name, what in (("name", "name"), ("rigid_body", "rigid body"),
-                             ("rigid_body_id", "rigid-body id")):
+                             ("rigid_body_id", "rigid-body id"), ("uri", "uri")):
         seen: dict[Any, int] = {}
         for k, d in enumerate(drones):
             v = getattr(d, field_name)
@@ -513,6 +537,8 @@ def validate_flight_dict(raw: Any, *, name: str = "flight", source: str = "") ->
             seen[v] = k
     addr_seen: dict[tuple[str, int], int] = {}
     for k, d in enumerate(drones):
+        if d.link == "crazyflie":  # addressed by its uri (checked above)
+            continue
         if (d.ip, d.port) in addr_seen and d.port != 0:
             _fail(f"drones[{k}].ip", f"duplicate address {d.ip}:{d.port} (also drones"
                   f"[{addr_seen[(d.ip, d.port)]}])")
@@ -568,8 +594,10 @@ def validate_flight_dict(raw: Any, *, name: str = "flight", source: str = "") ->
     mocap = _mocap(_table(raw, "mocap", ""))
     if any(d.link == "fake_tello" for d in ordered) and not all(
             d.link == "fake_tello" for d in ordered):
-        _fail("drones", "mix of fake_tello and tello links: a flight is either all real or all "
-              "simulated")
+        real = "/".join(t for t in LINK_TYPES if t != "fake_tello"
+                        and any(d.link == t for d in ordered))
+        _fail("drones", f"mix of fake_tello and {real} links: a flight is either all real or "
+              "all simulated")
     return FlightConfig(
         name=fname, description=desc, drones=ordered, offsets=offsets,  # type: ignore[arg-type]
         trajectory=traj, duration=duration, comm_range=comm_range, attackers=tuple(attackers),

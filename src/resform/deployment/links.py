@@ -77,6 +77,18 @@ class DroneLink(abc.ABC):
         """Command zero velocity and zero yaw rate (hover in place)."""
         self.send_velocity_body(0.0, 0.0, 0.0, 0.0)
 
+    # Optional pose hooks: the runtime calls them each tick, before ``send_velocity_body``,
+    # on links whose class overrides them (a Tello ignores both). Fire-and-forget, never raise.
+
+    def set_yaw(self, yaw: float) -> None:  # noqa: B027 - optional, deliberately empty
+        """The mocap yaw (rad, world ENU, +counter-clockwise from +x) the runtime used for
+        this tick's world -> body conversion, for a link that flies world-frame set-points
+        and must convert back with the same yaw. Default: ignored."""
+
+    def send_external_position(self, x: float, y: float, z: float) -> None:  # noqa: B027
+        """The drone's fresh motion-capture position (m, world ENU), for a vehicle whose own
+        estimator fuses an external position. Default: ignored."""
+
     def __enter__(self) -> Self:
         return self
 
