@@ -85,3 +85,22 @@ def test_attack_curriculum_scales_the_target_draw():
     tr.update = tr.n_updates
     assert tr.attack_scale() == 1.0
     assert build_trainer(PPOConfig(total_steps=200_000, n_envs=2, horizon=8)).attack_scale() == 1.0
+
+
+def test_per_mode_advantage_normalisation():
+    from resform.learning.ppo import normalize_advantages
+
+    adv = torch.tensor([1.0, 3.0, 10.0, 30.0, 2.0])
+    att = torch.tensor([False, False, True, True, False])
+    out = normalize_advantages(adv, att, "per-mode")
+    for sel in (att, ~att):
+        assert out[sel].mean().abs() < 1e-6 and out[sel].std() == pytest.approx(1.0, abs=1e-5)
+    # ranks within a mode are kept; the batch mode is the plain normalisation
+    assert out[2] < out[3] and out[0] < out[4] < out[1]
+    b = normalize_advantages(adv, att, "batch")
+    assert torch.allclose(b, (adv - adv.mean()) / (adv.std() + 1e-8))
+    one = normalize_advantages(torch.tensor([5.0, 1.0, 2.0]), torch.tensor([True, False, False]),
+                               "per-mode")
+    assert one[0] == 0.0 and torch.isfinite(one).all()
+    with pytest.raises(ValueError):
+        normalize_advantages(adv, att, "bogus")

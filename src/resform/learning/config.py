@@ -46,6 +46,8 @@ class PPOConfig:
                          "option; on, see docs/design.md)")
     init_log_std: float = _f(math.log(1.0 / 3.0), "initial log-std of the Gaussian policy "
                              "(ML-Agents' std 1 on its [-3, 3] action scale)")
+    adv_norm: str = _f("batch", "advantage normalisation: batch (ML-Agents) | per-mode "
+                       "(separately over jammed and linked decisions; ours)")
     attack_ramp: float = _f(0.0, "attack curriculum: the attackers' per-episode target "
                             "probability ramps linearly from 0 to its scenario value over "
                             "this fraction of training; 0 = no curriculum (ours)")

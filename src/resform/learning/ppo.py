@@ -56,6 +56,31 @@ from resform.simulation.scenario import load_scenario
 # ----------------------------------------------------------------------------- pure parts
 
 
+def normalize_advantages(adv: torch.Tensor, attacked: torch.Tensor, mode: str) -> torch.Tensor:
+    """Advantage normalisation. ``"batch"``: zero mean, unit std over the whole buffer
+    (ML-Agents). ``"per-mode"`` (ours): the same, separately over the jammed decisions and
+    the others. A jammed follower's returns swing 4-7x wider than a linked one's
+    (measured, docs/design.md), so batch normalisation shrinks the normal mode's
+    advantages by about 2x against the entropy bonus and lets the few jammed samples carry
+    most of the gradient; per mode, each decision mode gets unit scale.
+
+    Shapes: adv ``[N]``, attacked ``[N]`` bool. A mode with fewer than 2 samples is only
+    centred.
+    """
+    if mode == "batch":
+        return (adv - adv.mean()) / (adv.std() + 1e-8)
+    if mode != "per-mode":
+        raise ValueError(f"adv_norm must be 'batch' or 'per-mode', not {mode!r}")
+    out = torch.empty_like(adv)
+    for sel in (attacked, ~attacked):
+        a = adv[sel]
+        if a.numel() == 0:
+            continue
+        std = a.std() if a.numel() > 1 else a.new_ones(())
+        out[sel] = (a - a.mean()) / (std + 1e-8)
+    return out
+
+
 def compute_gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor,
                 terminals: torch.Tensor, cuts: torch.Tensor, gamma: float,
                 lam: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -304,7 +329,7 @@ class Trainer:
         flat = {k: v.reshape(-1, *v.shape[2:]) for k, v in buf.items()}
         adv = adv.reshape(-1)
         ret = ret.reshape(-1)
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        adv = normalize_advantages(adv, flat["attacked"], cfg.adv_norm)
         N = adv.shape[0]
         stats: dict[str, list[float]] = {k: [] for k in
                                          ("policy", "value", "entropy", "approx_kl", "clip_frac")}
