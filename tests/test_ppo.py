@@ -85,6 +85,11 @@ def test_attack_curriculum_scales_the_target_draw():
     tr.update = tr.n_updates
     assert tr.attack_scale() == 1.0
     assert build_trainer(PPOConfig(total_steps=200_000, n_envs=2, horizon=8)).attack_scale() == 1.0
+    step = build_trainer(PPOConfig(total_steps=200_000, attack_start=0.5, n_envs=2, horizon=8))
+    step.update = step.n_updates // 2 - 1
+    assert step.attack_scale() == 0.0
+    step.update = step.n_updates // 2 + 1
+    assert step.attack_scale() == 1.0
 
 
 def test_per_mode_advantage_normalisation():

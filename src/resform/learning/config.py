@@ -48,9 +48,11 @@ class PPOConfig:
                              "(ML-Agents' std 1 on its [-3, 3] action scale)")
     adv_norm: str = _f("batch", "advantage normalisation: batch (ML-Agents) | per-mode "
                        "(separately over jammed and linked decisions; ours)")
-    attack_ramp: float = _f(0.0, "attack curriculum: the attackers' per-episode target "
+    attack_start: float = _f(0.0, "attack curriculum: no attacked episode before this "
+                             "fraction of training (ours)")
+    attack_ramp: float = _f(0.0, "attack curriculum: then the attackers' per-episode target "
                             "probability ramps linearly from 0 to its scenario value over "
-                            "this fraction of training; 0 = no curriculum (ours)")
+                            "this fraction of training; 0 = at once (ours)")
     fuse: str = _f("concat", "how the encoder output meets o1: concat (the paper's "
                    "MLP(o1 || s')) | fill (a jammed follower's blanked link fields are "
                    "replaced by a learned readout of s'; ours)")

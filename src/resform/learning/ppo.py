@@ -224,12 +224,16 @@ class Trainer:
     # -- environment -----------------------------------------------------------------
 
     def attack_scale(self) -> float:
-        """Curriculum factor on the attackers' target probability: ramps linearly from 0
-        to 1 over the first ``attack_ramp`` of training (1 throughout when it is 0)."""
-        ramp = self.cfg.attack_ramp
+        """Curriculum factor on the attackers' target probability: 0 before the fraction
+        ``attack_start`` of training, then a linear ramp to 1 over ``attack_ramp`` (a step
+        when it is 0); 1 throughout when both are 0."""
+        frac = self.steps_done / max(self.cfg.total_steps, 1)
+        start, ramp = self.cfg.attack_start, self.cfg.attack_ramp
+        if frac < start:
+            return 0.0
         if ramp <= 0.0:
             return 1.0
-        return min(1.0, self.steps_done / (ramp * max(self.cfg.total_steps, 1)))
+        return min(1.0, (frac - start) / ramp)
 
     def _reset_envs(self) -> None:
         self.out = reset(self.params, self.cfg.n_envs, self.sim_gen,
