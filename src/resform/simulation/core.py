@@ -359,6 +359,10 @@ def make_step_fn(params: SimParams, compiled: bool | str = False, *,
             # 16-lane vectors over them are slower than plain code (measured ~2x).
             options = {"cpp.simdlen": 1}
         impl = torch.compile(own, dynamic=dynamic, fullgraph=True, options=options)
+        # array_api_compat's type checks are lru_cache-wrapped pure functions of the type;
+        # dynamo traces through them (correct here) and says so once: not for the user.
+        warnings.filterwarnings("ignore", message="Dynamo detected a call to a "
+                                "`functools.lru_cache`", category=UserWarning)
     fallback = mode == "auto"
 
     def fast_step(p: SimParams, state: SimState, action: torch.Tensor) -> StepOutput:
