@@ -31,3 +31,33 @@ def make_scenario(**overrides) -> Scenario:
 @pytest.fixture
 def base_dict() -> dict:
     return copy.deepcopy(BASE)
+
+
+def to_toml(d: dict) -> str:
+    """Just enough TOML for the config dicts of the tests: scalars, lists, inline tables,
+    tables and arrays of tables (one level)."""
+    import json
+
+    def val(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{ " + ", ".join(f"{k} = {val(x)}" for k, x in v.items()) + " }"
+        return repr(v)
+
+    def is_tables(v) -> bool:
+        return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+    lines = [f"{k} = {val(v)}" for k, v in d.items()
+             if not isinstance(v, dict) and not is_tables(v)]
+    for k, v in d.items():
+        if isinstance(v, dict):
+            lines += [f"\n[{k}]"] + [f"{kk} = {val(x)}" for kk, x in v.items()]
+        elif is_tables(v):
+            for item in v:
+                lines += [f"\n[[{k}]]"] + [f"{kk} = {val(x)}" for kk, x in item.items()]
+    return "\n".join(lines) + "\n"

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import re
 import sys
@@ -14,6 +13,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from conftest import to_toml
 
 from resform.deployment import crazyflie as cf_mod
 from resform.deployment.crazyflie import (
@@ -529,39 +529,11 @@ def _crazyflie_raw(n: int = 5) -> dict:
     return raw
 
 
-def _toml(d: dict) -> str:
-    """Just enough TOML for these dicts (tables, arrays of tables, scalars, lists)."""
-
-    def val(v) -> str:
-        if isinstance(v, bool):
-            return str(v).lower()
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        if isinstance(v, dict):
-            return "{ " + ", ".join(f"{k} = {val(x)}" for k, x in v.items()) + " }"
-        return repr(v)
-
-    def is_tables(v) -> bool:
-        return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
-
-    lines = [f"{k} = {val(v)}" for k, v in d.items()
-             if not isinstance(v, dict) and not is_tables(v)]
-    for k, v in d.items():
-        if isinstance(v, dict):
-            lines += [f"\n[{k}]"] + [f"{kk} = {val(x)}" for kk, x in v.items()]
-        elif is_tables(v):
-            for item in v:
-                lines += [f"\n[[{k}]]"] + [f"{kk} = {val(x)}" for kk, x in item.items()]
-    return "\n".join(lines) + "\n"
-
-
 def test_crazyflie_config_loads(tmp_path: Path) -> None:
     raw = _crazyflie_raw(2)  # leader and f2 Crazyflies, three Tellos: a mixed real flight
     raw["drones"][1]["ip"] = "192.168.1.50"  # optional on a crazyflie, and unused
     path = tmp_path / "cf_flight.toml"
-    path.write_text(_toml(raw))
+    path.write_text(to_toml(raw))
     cfg = load_flight_config(path)
     leader, f2, f3 = cfg.drones[:3]
     assert (leader.link, leader.uri, leader.ip) == ("crazyflie", "radio://0/80/2M/E7E7E7E700",

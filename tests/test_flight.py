@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import to_toml
 
 from resform.deployment import flight as flight_mod
 from resform.deployment.fake_natnet import FakeNatNetServer
@@ -625,7 +626,7 @@ def _fake_cli_config(tmp_path: Path, policy: str, first_ip: int) -> Path:
     raw["policy"]["source"] = policy
     raw["limits"].update(hover_settle_s=0.5)
     cfg_path = tmp_path / "fake_flight.toml"
-    cfg_path.write_text(_to_toml(raw))
+    cfg_path.write_text(to_toml(raw))
     return cfg_path
 
 
@@ -708,29 +709,3 @@ def test_calibrate_rc_recovers_the_fake_gain() -> None:
     assert "land" in fake.received()
 
 
-def _to_toml(d: dict, prefix: str = "") -> str:
-    """Minimal TOML writer for the config dicts used here."""
-
-    def val(v) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        if isinstance(v, dict):
-            return "{ " + ", ".join(f"{k} = {val(x)}" for k, x in v.items()) + " }"
-        return repr(v)
-
-    out = [f"{k} = {val(v)}" for k, v in d.items()
-           if not isinstance(v, dict) and not (isinstance(v, list) and v
-                                               and isinstance(v[0], dict))]
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.append(f"\n[{prefix}{k}]")
-            out += [f"{kk} = {val(x)}" for kk, x in v.items()]
-        elif isinstance(v, list) and v and isinstance(v[0], dict):
-            for item in v:
-                out.append(f"\n[[{prefix}{k}]]")
-                out += [f"{kk} = {val(x)}" for kk, x in item.items()]
-    return "\n".join(out) + "\n"
