@@ -2,9 +2,10 @@
 
     .venv/bin/python scripts/make_shipped_policies.py [--names gat,ppo,sac] [--seeds 3]
 
-Runs go to runs/shipped/runs/<name>_seed<k>; the policy directories (weights of seed 0,
-every seed's train_log, meta.json with the command and configs) are copied into
-src/resform/policies/<name>/, with the ONNX export of the weights (policy.onnx).
+Runs go to runs/shipped/runs/<name>_seed<k>; the policy directories (weights of the seed
+resform.learning.retrain.select_seed picks, every seed's train_log, meta.json with the
+command and configs) are copied into src/resform/policies/<name>/, with the ONNX export
+of the weights (policy.onnx).
 Configurations: resform.learning.retrain.shipped_configs().
 """
 

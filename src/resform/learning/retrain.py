@@ -1,7 +1,7 @@
 """Retrain the shipped policies: the one place their training configurations live.
 
 ``resform reproduce --train`` and ``scripts/make_shipped_policies.py`` both call
-:func:`retrain_all`; a policy directory gets ``policy.safetensors`` (seed 0's final
+:func:`retrain_all`; a policy directory gets ``policy.safetensors`` (the final
 weights of the seed :func:`select_seed` picks), one ``train_log_seed<k>.csv`` per seed (the
 reward curves), and ``meta.json`` with the exact command, seeds, configs, wall times and
 the selection.
