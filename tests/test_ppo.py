@@ -109,3 +109,21 @@ def test_per_mode_advantage_normalisation():
     assert one[0] == 0.0 and torch.isfinite(one).all()
     with pytest.raises(ValueError):
         normalize_advantages(adv, att, "bogus")
+
+
+def test_encoder_lr_scale_groups():
+    from resform.learning.config import PPOConfig
+    from resform.learning.ppo import build_trainer
+
+    one = build_trainer(PPOConfig(total_steps=20_000, n_envs=2, horizon=8))
+    assert len(one.opt.param_groups) == 1
+    tr = build_trainer(PPOConfig(total_steps=20_000, n_envs=2, horizon=8, encoder_lr_scale=0.1))
+    rest, enc = tr.opt.param_groups
+    enc_ids = {id(p) for p in (*tr.actor.net.encoder.parameters(),
+                               *tr.critic.net.encoder.parameters())}
+    assert {id(p) for p in enc["params"]} == enc_ids and enc_ids
+    assert not enc_ids & {id(p) for p in rest["params"]}
+    assert sum(len(g["params"]) for g in tr.opt.param_groups) == len(one.opt.param_groups[0]
+                                                                      ["params"])
+    tr.update_policy(tr.collect())
+    assert enc["lr"] == pytest.approx(0.1 * rest["lr"])

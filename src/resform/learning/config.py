@@ -46,6 +46,8 @@ class PPOConfig:
                          "option; on, see docs/design.md)")
     init_log_std: float = _f(math.log(1.0 / 3.0), "initial log-std of the Gaussian policy "
                              "(ML-Agents' std 1 on its [-3, 3] action scale)")
+    encoder_lr_scale: float = _f(1.0, "learning rate of the encoders' parameters relative to "
+                                 "lr (ours)")
     adv_norm: str = _f("batch", "advantage normalisation: batch (ML-Agents) | per-mode "
                        "(separately over jammed and linked decisions; ours)")
     attack_start: float = _f(0.0, "attack curriculum: no attacked episode before this "

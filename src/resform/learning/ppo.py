@@ -327,7 +327,7 @@ class Trainer:
         clip = linear_decay(cfg.clip_eps, 0.1, frac, cfg.lr_schedule)
         beta = linear_decay(cfg.entropy_beta, 1e-5, frac, cfg.lr_schedule)
         for g in self.opt.param_groups:
-            g["lr"] = lr
+            g["lr"] = lr * g.get("lr_scale", 1.0)
         adv, ret = compute_gae(buf["reward"], buf["value"], buf["next_value"], buf["terminal"],
                                buf["cut"], cfg.gamma, cfg.gae_lambda)
         flat = {k: v.reshape(-1, *v.shape[2:]) for k, v in buf.items()}
@@ -416,7 +416,15 @@ def build_trainer(cfg: PPOConfig) -> Trainer:
     actor = Actor(cfg.encoder, scen.n_max, cfg.hidden, cfg.init_log_std, cfg.normalize, **net)
     critic = Critic(cfg.critic_encoder or cfg.encoder, scen.n_max, cfg.hidden, cfg.normalize,
                     **net)
-    opt = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()), lr=cfg.lr)
+    params_all = list(actor.parameters()) + list(critic.parameters())
+    if cfg.encoder_lr_scale == 1.0:
+        opt = torch.optim.Adam(params_all, lr=cfg.lr)
+    else:  # the encoders' parameters in a second group with a scaled learning rate
+        enc = {id(p) for p in (*actor.net.encoder.parameters(), *critic.net.encoder.parameters())}
+        opt = torch.optim.Adam(
+            [{"params": [p for p in params_all if id(p) not in enc], "lr_scale": 1.0},
+             {"params": [p for p in params_all if id(p) in enc],
+              "lr_scale": cfg.encoder_lr_scale}], lr=cfg.lr)
     return Trainer(cfg, params, actor, critic, opt,
                    torch.Generator().manual_seed(cfg.seed),
                    torch.Generator().manual_seed(cfg.seed + 1_000_003))
