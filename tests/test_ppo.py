@@ -127,3 +127,23 @@ def test_encoder_lr_scale_groups():
                                                                       ["params"])
     tr.update_policy(tr.collect())
     assert enc["lr"] == pytest.approx(0.1 * rest["lr"])
+
+
+def test_projected_grads_remove_the_conflicting_part():
+    from resform.learning.ppo import set_projected_grads
+
+    w = torch.nn.Parameter(torch.zeros(2))
+    # linked part wants +x; jammed part wants -x and +y: its -x component is removed
+    lin = -(w * torch.tensor([1.0, 0.0])).sum()
+    jam = -(w * torch.tensor([-1.0, 1.0])).sum()
+    set_projected_grads([w], [lin, jam])
+    assert torch.allclose(w.grad, torch.tensor([-1.0, -1.0]))
+    # no conflict: the plain sum
+    w.grad = None
+    set_projected_grads([w], [-(w * torch.tensor([1.0, 0.0])).sum(),
+                              -(w * torch.tensor([1.0, 1.0])).sum()])
+    assert torch.allclose(w.grad, torch.tensor([-2.0, -1.0]))
+    # an empty part (NaN mean) counts as zero
+    w.grad = None
+    set_projected_grads([w], [-(w * torch.tensor([1.0, 0.0])).sum(), torch.tensor(float("nan"))])
+    assert torch.allclose(w.grad, torch.tensor([-1.0, 0.0]))

@@ -46,6 +46,9 @@ class PPOConfig:
                          "option; on, see docs/design.md)")
     init_log_std: float = _f(math.log(1.0 / 3.0), "initial log-std of the Gaussian policy "
                              "(ML-Agents' std 1 on its [-3, 3] action scale)")
+    mode_grad: str = _f("sum", "gradient of a minibatch: sum (the usual loss) | project "
+                        "(the jammed decisions' part projected off the linked part where "
+                        "they conflict, one-way PCGrad; ours)")
     encoder_lr_scale: float = _f(1.0, "learning rate of the encoders' parameters relative to "
                                  "lr (ours)")
     adv_norm: str = _f("batch", "advantage normalisation: batch (ML-Agents) | per-mode "

@@ -81,6 +81,33 @@ def normalize_advantages(adv: torch.Tensor, attacked: torch.Tensor, mode: str) -
     return out
 
 
+def set_projected_grads(params: list[torch.nn.Parameter],
+                        losses: list[torch.Tensor]) -> None:
+    """``p.grad`` = g_0 + g_1 with g_1 projected off g_0 where they conflict (PCGrad, one
+    way): ``losses`` = [linked part, jammed part] of the minibatch loss (each weighted by
+    its share, so they sum to the usual loss). The jammed decisions then cannot push the
+    parameters against what the linked decisions ask for. A part with no samples (a NaN
+    mean) counts as zero."""
+    grads = []
+    for loss in losses:
+        if not torch.isfinite(loss):
+            grads.append(torch.zeros(sum(p.numel() for p in params)))
+            continue
+        g = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
+        grads.append(torch.cat([torch.zeros(p.numel()) if x is None else x.reshape(-1)
+                                for x, p in zip(g, params, strict=True)]))
+    g0, g1 = grads
+    dot = torch.dot(g0, g1)
+    if dot < 0:
+        g1 = g1 - dot / g0.dot(g0).clamp_min(1e-20) * g0
+    total = g0 + g1
+    k = 0
+    for p in params:
+        n = p.numel()
+        p.grad = total[k:k + n].view_as(p).clone()
+        k += n
+
+
 def compute_gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor,
                 terminals: torch.Tensor, cuts: torch.Tensor, gamma: float,
                 lam: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -350,7 +377,15 @@ class Trainer:
                 loss = ppo_loss(logp, flat["logp"][idx], adv[idx], val, flat["value"][idx],
                                 ret[idx], ent, clip, beta, cfg.value_coef)
                 self.opt.zero_grad(set_to_none=True)
-                loss.total.backward()
+                if cfg.mode_grad == "project":
+                    jammed = flat["attacked"][idx]
+                    set_projected_grads(params, [
+                        ppo_loss(logp[m], flat["logp"][idx][m], adv[idx][m], val[m],
+                                 flat["value"][idx][m], ret[idx][m], ent[m], clip, beta,
+                                 cfg.value_coef).total * (m.sum() / m.numel())
+                        for m in (~jammed, jammed)])
+                else:
+                    loss.total.backward()
                 if cfg.max_grad_norm > 0:
                     torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
                 self.opt.step()
