@@ -54,3 +54,21 @@ def test_reference_table_starts_at_zero():
     table = reference_table(trajs, 0.02, 100)
     assert table.shape == (len(trajs), 101, 9)
     assert torch.all(table[:, 0, :3] == 0)
+
+
+def test_numpy_evaluation_matches_the_torch_derivatives():
+    """The flight runtime's NumPy path (central differences of the same closed form) agrees
+    with the simulator's forward-mode derivatives on every trajectory type."""
+    import numpy as np
+
+    from resform.simulation.trajectories import evaluate_numpy
+
+    t = torch.linspace(0.0, 20.0, 2001, dtype=torch.float64)
+    for kind, params in TRAJECTORY_PARAMS.items():
+        traj = Trajectory(type=kind, params=dict(params))
+        want = evaluate(traj, t)
+        got = evaluate_numpy(traj, t.numpy())
+        assert all(isinstance(g, np.ndarray) for g in got)
+        np.testing.assert_allclose(got[0], want[0].numpy(), atol=1e-12, err_msg=kind)
+        np.testing.assert_allclose(got[1], want[1].numpy(), atol=1e-5, err_msg=kind)
+        np.testing.assert_allclose(got[2], want[2].numpy(), atol=1e-3, err_msg=kind)
