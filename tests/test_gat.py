@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from torch.nn import functional as F
 
@@ -212,3 +213,70 @@ def test_fill_fusion_only_touches_jammed_rows():
         so_filled[:, 3:9] = fill.net.fill(enc)
         want = torch.tanh(concat.net.trunk(torch.cat([so_filled, enc], -1)))
         torch.testing.assert_close(fill(so, nb, mask)[jammed], want[jammed])
+
+
+def test_link_estimate_loss_by_hand():
+    """The auxiliary loss: the readout's squared error on the 6 link fields against the
+    true ones, averaged over the samples that have a neighbour; the encoder sees o1 blanked
+    as the attack blanks it."""
+    from resform.learning.networks import EncodedMLP
+
+    torch.manual_seed(0)
+    net = EncodedMLP("gat", 3, 4, normalize=False, fuse="fill")
+    with torch.no_grad():
+        net.fill.weight.zero_()
+        net.fill.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0, 0.0, 2.0]))
+    true_self = torch.zeros(3, 10)
+    true_self[:, 3:9] = torch.tensor([[1.0, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0],
+                                      [5.0, 5, 5, 5, 5, 5]])
+    true_self[:, 9] = 1.0
+    nbr = torch.randn(3, 3, 6)
+    mask = torch.tensor([[True, False, False], [True, True, False], [False, False, False]])
+    loss = net.link_estimate_loss(true_self, nbr, mask).detach()
+    # sample 0: error only in the last field (2)^2 = 4; sample 1: 1 + 4 = 5; sample 2: no
+    # neighbour, not counted
+    assert float(loss) == pytest.approx((4.0 + 5.0) / 2)
+    # the encoder's query is o1 blanked: the link fields and the flag do not matter
+    with torch.no_grad():
+        torch.nn.init.normal_(net.fill.weight)
+    seen = []
+    hook = net.encoder.register_forward_hook(lambda m, args, out: seen.append(args[0]))
+    net.link_estimate_loss(true_self, nbr, mask)
+    hook.remove()
+    assert torch.equal(seen[0][:, 3:], torch.zeros(3, 7))
+    # the concat actor has no readout to train
+    with pytest.raises(ValueError, match="fill"):
+        EncodedMLP("gat", 3, 4, normalize=False).link_estimate_loss(true_self, nbr, mask)
+
+
+def test_link_estimator_learns_the_slot_error_from_neighbours():
+    """Trained on the auxiliary loss alone, the GAT's readout recovers a follower's slot
+    error and the leader's velocity from neighbours that hold their slots (then each
+    neighbour row is exactly the slot error, docs/observation.md) far better than the best
+    constant readout."""
+    from resform.learning.networks import EncodedMLP
+    from resform.simulation.core import SimParams, link_truth, reset
+    from resform.simulation.scenario import load_scenario
+
+    torch.manual_seed(0)
+    params = SimParams.from_scenario(load_scenario("circle"))
+    B = 256
+    st = reset(params, B, torch.Generator().manual_seed(0)).state
+    slots = st.pos[:, :1] + params.offsets_all
+    slots[:, 1] += 0.25 * (2 * torch.rand(B, 3) - 1)  # F2 off its slot, the others on theirs
+    vel = (2 * torch.rand(B, 1, 3) - 1).expand_as(st.vel).clone()  # the formation's velocity
+    truth = link_truth(params, st._replace(pos=slots, vel=vel))
+    so, nb, mk = truth.self_obs[:, 0], truth.nbr_obs[:, 0], truth.nbr_mask[:, 0]
+    assert bool(mk.any(-1).all())
+    net = EncodedMLP("gat", mk.shape[-1], 4, normalize=False, fuse="fill")
+    with torch.no_grad():
+        net.fill.weight.zero_()
+        net.fill.bias.copy_(so[:, 3:9].mean(0))  # the best constant readout
+    before = float(net.link_estimate_loss(so, nb, mk).detach())
+    opt = torch.optim.Adam(list(net.encoder.parameters()) + list(net.fill.parameters()), 1e-2)
+    for _ in range(300):
+        opt.zero_grad()
+        net.link_estimate_loss(so, nb, mk).backward()
+        opt.step()
+    after = float(net.link_estimate_loss(so, nb, mk).detach())
+    assert after < 0.1 * before, (before, after)

@@ -179,3 +179,26 @@ def test_observation_code_gives_the_same_values_on_numpy(select):
         ot, on = policy_observation(mt, dual), policy_observation(mn, dual)
         for a, b in zip(ot, on, strict=True):
             np.testing.assert_allclose(b, a.numpy(), atol=1e-6)
+
+
+def test_link_truth_is_the_unjammed_unmasked_observation():
+    """``link_truth`` (the auxiliary loss's targets): the true slot error and leader
+    velocity for jammed followers too, and every sensed neighbour whatever the dual mode."""
+    from resform.simulation.core import SimParams, link_truth, reset
+    from resform.simulation.scenario import load_scenario
+
+    params = SimParams.from_scenario(load_scenario("circle"))
+    out = reset(params, 64, torch.Generator().manual_seed(3))
+    jammed = ~out.meas.link_up
+    assert jammed.any() and (~jammed).any()
+    truth = link_truth(params, out.state)
+    st = out.state
+    slot_err = st.pos[:, 1:] - st.pos[:, :1] - params.offsets_all[1:]
+    torch.testing.assert_close(truth.self_obs[..., 3:6], slot_err)
+    torch.testing.assert_close(truth.self_obs[..., 6:9], st.vel[:, :1].expand_as(slot_err))
+    assert bool((truth.self_obs[..., 9] == 1).all())
+    # linked followers: exactly their own observation's o1
+    torch.testing.assert_close(truth.self_obs[~jammed], out.obs.self_obs[~jammed])
+    # the buffer is the sensed one: equal to the observation's where the follower is jammed
+    assert torch.equal(truth.nbr_mask, out.meas.nbr_mask)
+    torch.testing.assert_close(truth.nbr_obs[jammed], out.obs.nbr_obs[jammed])

@@ -61,6 +61,10 @@ class PPOConfig:
     fuse: str = _f("concat", "how the encoder output meets o1: concat (the paper's "
                    "MLP(o1 || s')) | fill (a jammed follower's blanked link fields are "
                    "replaced by a learned readout of s'; ours)")
+    aux_coef: float = _f(0.0, "weight of the link estimator's auxiliary loss (needs fuse = "
+                         "fill): the readout of s' regresses the true slot error and leader "
+                         "velocity from the neighbours, on every follower's data as if "
+                         "jammed; 0 disables (ours)")
     norm_groups: str = _f("axis", "normaliser statistics per column (axis) or shared by the "
                           "three axes of each vector (vector, ours)")
     encoder_dim: int = _f(0, "width of the attention encoders (0: 64 for the GAT, 128 for "

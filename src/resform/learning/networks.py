@@ -167,6 +167,39 @@ class EncodedMLP(nn.Module):
         return self.trunk(torch.cat([self_obs, enc], dim=-1))
 
 
+    def link_estimate_loss(self, true_self: torch.Tensor, nbr: torch.Tensor,
+                           mask: torch.Tensor) -> torch.Tensor:
+        """Auxiliary loss of the ``fill`` readout (ours, ``PPOConfig.aux_coef``): the squared
+        error of the link-field estimate ``F s'`` against the true link fields, both in
+        normalised units, as if every follower were jammed.
+
+        Args:
+            true_self: ``[..., 10]`` o1 with the link up (the true slot error and leader
+                velocity; :func:`resform.simulation.core.link_truth`).
+            nbr, mask: ``[..., M, 6]`` / ``[..., M]`` every sensed neighbour (no dual-mode
+                masking), raw.
+
+        Returns the mean over the samples with at least one neighbour of the summed squared
+        error over the 6 link fields (0 when no sample has a neighbour). The encoder's input
+        is o1 blanked as the attack blanks it, so the estimator trains on the input a
+        jammed follower sees, from every follower's data.
+        """
+        if self.fill is None:
+            raise ValueError("link_estimate_loss needs fuse = 'fill'")
+        keep = torch.ones(true_self.shape[-1], dtype=true_self.dtype, device=true_self.device)
+        keep[LINK_FIELDS.start:LINK_FLAG + 1] = 0.0  # slot error, leader velocity, flag
+        blanked = true_self * keep
+        target = true_self[..., LINK_FIELDS]
+        if self.normalize:
+            blanked = self.norm_self(blanked)
+            target = self.norm_self(true_self)[..., LINK_FIELDS]
+            nbr = self.norm_nbr(nbr) * mask.unsqueeze(-1).to(nbr.dtype)
+        est = self.fill(self.encoder(blanked, nbr, mask))
+        has = mask.any(dim=-1).to(est.dtype)
+        sq = ((est - target) ** 2).sum(-1)
+        return (sq * has).sum() / has.sum().clamp_min(1.0)
+
+
 class Actor(nn.Module):
     """Gaussian policy with tanh-bounded mean and state-independent log-std."""
 

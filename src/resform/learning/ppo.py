@@ -49,7 +49,7 @@ from resform.learning.checkpoint import (
 )
 from resform.learning.config import PPOConfig, config_from_dict, config_to_dict, net_options
 from resform.learning.networks import Actor, Critic
-from resform.simulation.core import SimParams, SimState, StepOutput, reset, step
+from resform.simulation.core import SimParams, SimState, StepOutput, link_truth, reset, step
 from resform.simulation.observation import PolicyObservation
 from resform.simulation.scenario import load_scenario
 
@@ -297,6 +297,10 @@ class Trainer:
             "error": torch.zeros(H, n),
             "attacked": torch.zeros(H, n, dtype=torch.bool),
         }
+        if cfg.aux_coef > 0:  # privileged targets of the link estimator (link_truth)
+            buf["aux_self"] = torch.zeros_like(buf["self_obs"])
+            buf["aux_nbr"] = torch.zeros_like(buf["nbr_obs"])
+            buf["aux_mask"] = torch.zeros_like(buf["nbr_mask"])
         log_std = self.actor.log_std
         std = log_std.exp()
         value = self._values(self.out.obs)
@@ -312,6 +316,11 @@ class Trainer:
             buf["action"][t] = action.reshape(n, 4)
             buf["logp"][t] = gaussian_log_prob(mean, log_std, action).reshape(n)
             buf["value"][t] = value.reshape(n)
+            if cfg.aux_coef > 0:
+                truth = link_truth(self.params, self.out.state)
+                buf["aux_self"][t] = truth.self_obs.reshape(n, -1)
+                buf["aux_nbr"][t] = truth.nbr_obs.reshape(n, M, -1)
+                buf["aux_mask"][t] = truth.nbr_mask.reshape(n, M)
             # The action is held for decision_period simulator steps (ML-Agents'
             # DecisionRequester); the rewards in between add up to this decision's reward.
             r_sum = torch.zeros(B, F)
@@ -364,6 +373,7 @@ class Trainer:
         N = adv.shape[0]
         stats: dict[str, list[float]] = {k: [] for k in
                                          ("policy", "value", "entropy", "approx_kl", "clip_frac")}
+        aux_losses: list[float] = []
         params = list(self.actor.parameters()) + list(self.critic.parameters())
         for _ in range(cfg.epochs):
             perm = torch.randperm(N, generator=self.sample_gen)
@@ -377,6 +387,13 @@ class Trainer:
                 loss = ppo_loss(logp, flat["logp"][idx], adv[idx], val, flat["value"][idx],
                                 ret[idx], ent, clip, beta, cfg.value_coef)
                 self.opt.zero_grad(set_to_none=True)
+                if cfg.aux_coef > 0:  # the link estimators of actor and critic (fuse = fill)
+                    a_so, a_nb, a_mk = (flat["aux_self"][idx], flat["aux_nbr"][idx],
+                                        flat["aux_mask"][idx])
+                    aux = (self.actor.net.link_estimate_loss(a_so, a_nb, a_mk)
+                           + self.critic.net.link_estimate_loss(a_so, a_nb, a_mk))
+                    (cfg.aux_coef * aux).backward()  # its own graph; adds to the PPO grads
+                    aux_losses.append(float(aux.detach()))
                 if cfg.mode_grad == "project":
                     jammed = flat["attacked"][idx]
                     set_projected_grads(params, [
@@ -393,6 +410,7 @@ class Trainer:
                     stats[k].append(float(getattr(loss, k).detach()))
         out = {f"loss_{k}" if k in ("policy", "value") else k: sum(v) / max(len(v), 1)
                for k, v in stats.items()}
+        out["loss_aux"] = sum(aux_losses) / len(aux_losses) if aux_losses else float("nan")
         out.update(lr=lr, clip_eps=clip, beta=beta,
                    std=float(self.actor.log_std.detach().exp().mean()))
         return out
@@ -444,6 +462,10 @@ class Trainer:
 def build_trainer(cfg: PPOConfig) -> Trainer:
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
+    if cfg.aux_coef > 0 and cfg.fuse != "fill":
+        raise ValueError("aux_coef > 0 trains the fill readout: it needs fuse = 'fill'")
+    if cfg.aux_coef > 0 and cfg.mode_grad != "sum":
+        raise ValueError("aux_coef > 0 needs mode_grad = 'sum' (project sets the gradients)")
     scen = load_scenario(cfg.scenario)
     params = SimParams.from_scenario(scen)
     torch.manual_seed(cfg.seed)
@@ -468,7 +490,8 @@ def build_trainer(cfg: PPOConfig) -> Trainer:
 LOG_FIELDS = ["update", "steps", "wall_s", "samples_per_s", "mean_step_reward",
               "formation_error", "attacked_fraction", "episode_return",
               "episode_formation_error", "episode_attacked_fraction", "loss_policy",
-              "loss_value", "entropy", "approx_kl", "clip_frac", "lr", "clip_eps", "beta", "std"]
+              "loss_value", "entropy", "approx_kl", "clip_frac", "lr", "clip_eps", "beta", "std",
+              "loss_aux"]
 
 
 def train_ppo(cfg: PPOConfig, out_dir: str | Path, resume: bool = False,

@@ -248,6 +248,23 @@ def _observe(params: SimParams, state: SimState, follower_acc: torch.Tensor,
     return meas, obs, reward, metrics
 
 
+def link_truth(params: SimParams, state: SimState) -> PolicyObservation:
+    """What every follower would observe with the leader link up and the neighbour buffer
+    always filled: ``self_obs`` holds the true slot error and leader velocity, ``nbr_obs`` /
+    ``nbr_mask`` every sensed neighbour, whatever the attack and the dual mode.
+
+    Privileged training data (ours): the targets of the link estimator's auxiliary loss
+    (``PPOConfig.aux_coef``); never an input of a policy. Shapes as the observation:
+    ``[B, F, 10]``, ``[B, F, N_max, 6]``, ``[B, F, N_max]``.
+    """
+    scen = params.scenario
+    B, F = state.pos.shape[0], scen.n_followers
+    up = torch.ones(B, F, dtype=torch.bool, device=state.pos.device)
+    meas = measure(state.pos, state.vel, state.leader_acc, up, params.offsets_all,
+                   scen.comm_range, scen.n_max, self_mask=params.follower_self)
+    return policy_observation(meas, dual_mode=False)
+
+
 def step(params: SimParams, state: SimState, action: torch.Tensor) -> StepOutput:
     """Advance every environment by ``dt`` (the eager reference; see :func:`make_step_fn`).
 
