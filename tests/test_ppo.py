@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -147,3 +149,33 @@ def test_projected_grads_remove_the_conflicting_part():
     w.grad = None
     set_projected_grads([w], [-(w * torch.tensor([1.0, 0.0])).sum(), torch.tensor(float("nan"))])
     assert torch.allclose(w.grad, torch.tensor([-1.0, 0.0]))
+
+
+@pytest.mark.parametrize("aux_data", ["all", "jammed"])
+def test_auxiliary_link_loss_trains_the_readout(aux_data):
+    """One update with ``aux_coef``: the rollout carries the privileged targets, the loss is
+    logged (the circle jams F2 from the start, so ``jammed`` has samples too) and the fill
+    readout moves."""
+    from resform.learning.config import PPOConfig
+    from resform.learning.ppo import build_trainer
+
+    cfg = PPOConfig(scenario="circle", total_steps=20_000, n_envs=4, horizon=8, batch_size=64,
+                    fuse="fill", aux_coef=1.0, aux_data=aux_data)
+    tr = build_trainer(cfg)
+    buf = tr.collect()
+    assert {"aux_self", "aux_nbr", "aux_mask"} <= buf.keys()
+    before = tr.actor.net.fill.weight.detach().clone()
+    stats = tr.update_policy(buf)
+    assert math.isfinite(stats["loss_aux"]) and stats["loss_aux"] > 0
+    assert not torch.equal(before, tr.actor.net.fill.weight.detach())
+
+
+def test_auxiliary_loss_config_is_checked():
+    from resform.learning.config import PPOConfig
+    from resform.learning.ppo import build_trainer
+
+    with pytest.raises(ValueError, match="fill"):
+        build_trainer(PPOConfig(total_steps=20_000, n_envs=2, horizon=8, aux_coef=1.0))
+    with pytest.raises(ValueError, match="aux_data"):
+        build_trainer(PPOConfig(total_steps=20_000, n_envs=2, horizon=8, fuse="fill",
+                                aux_coef=1.0, aux_data="some"))

@@ -65,6 +65,9 @@ class PPOConfig:
                          "fill): the readout of s' regresses the true slot error and leader "
                          "velocity from the neighbours, on every follower's data as if "
                          "jammed; 0 disables (ours)")
+    aux_data: str = _f("all", "the auxiliary loss's samples: all (every follower's data, as "
+                       "if jammed) | jammed (the jammed decisions only: the conditions the "
+                       "estimate is used in, neighbours that hold their slots) (ours)")
     norm_groups: str = _f("axis", "normaliser statistics per column (axis) or shared by the "
                           "three axes of each vector (vector, ours)")
     encoder_dim: int = _f(0, "width of the attention encoders (0: 64 for the GAT, 128 for "

@@ -48,7 +48,7 @@ from resform.learning.checkpoint import (
     save_checkpoint,
 )
 from resform.learning.config import PPOConfig, config_from_dict, config_to_dict, net_options
-from resform.learning.networks import Actor, Critic
+from resform.learning.networks import LINK_FLAG, Actor, Critic
 from resform.simulation.core import SimParams, SimState, StepOutput, link_truth, reset, step
 from resform.simulation.observation import PolicyObservation
 from resform.simulation.scenario import load_scenario
@@ -390,6 +390,9 @@ class Trainer:
                 if cfg.aux_coef > 0:  # the link estimators of actor and critic (fuse = fill)
                     a_so, a_nb, a_mk = (flat["aux_self"][idx], flat["aux_nbr"][idx],
                                         flat["aux_mask"][idx])
+                    if cfg.aux_data == "jammed":  # link flag down at the decision
+                        sel = so[:, LINK_FLAG] == 0
+                        a_so, a_nb, a_mk = a_so[sel], a_nb[sel], a_mk[sel]
                     aux = (self.actor.net.link_estimate_loss(a_so, a_nb, a_mk)
                            + self.critic.net.link_estimate_loss(a_so, a_nb, a_mk))
                     (cfg.aux_coef * aux).backward()  # its own graph; adds to the PPO grads
@@ -464,6 +467,8 @@ def build_trainer(cfg: PPOConfig) -> Trainer:
         torch.set_num_threads(cfg.threads)
     if cfg.aux_coef > 0 and cfg.fuse != "fill":
         raise ValueError("aux_coef > 0 trains the fill readout: it needs fuse = 'fill'")
+    if cfg.aux_data not in ("all", "jammed"):
+        raise ValueError(f"aux_data must be 'all' or 'jammed', not {cfg.aux_data!r}")
     if cfg.aux_coef > 0 and cfg.mode_grad != "sum":
         raise ValueError("aux_coef > 0 needs mode_grad = 'sum' (project sets the gradients)")
     scen = load_scenario(cfg.scenario)
