@@ -249,7 +249,8 @@ def test_link_estimate_loss_by_hand():
         EncodedMLP("gat", 3, 4, normalize=False).link_estimate_loss(true_self, nbr, mask)
 
 
-def test_link_estimator_learns_the_slot_error_from_neighbours():
+@pytest.mark.parametrize("fuse", ["fill", "fill-linear"])
+def test_link_estimator_learns_the_slot_error_from_neighbours(fuse):
     """Trained on the auxiliary loss alone, the GAT's readout recovers a follower's slot
     error and the leader's velocity from neighbours that hold their slots (then each
     neighbour row is exactly the slot error, docs/observation.md) far better than the best
@@ -268,7 +269,7 @@ def test_link_estimator_learns_the_slot_error_from_neighbours():
     truth = link_truth(params, st._replace(pos=slots, vel=vel))
     so, nb, mk = truth.self_obs[:, 0], truth.nbr_obs[:, 0], truth.nbr_mask[:, 0]
     assert bool(mk.any(-1).all())
-    net = EncodedMLP("gat", mk.shape[-1], 4, normalize=False, fuse="fill")
+    net = EncodedMLP("gat", mk.shape[-1], 4, normalize=False, fuse=fuse)
     with torch.no_grad():
         net.fill.weight.zero_()
         net.fill.bias.copy_(so[:, 3:9].mean(0))  # the best constant readout
@@ -280,3 +281,19 @@ def test_link_estimator_learns_the_slot_error_from_neighbours():
         opt.step()
     after = float(net.link_estimate_loss(so, nb, mk).detach())
     assert after < 0.1 * before, (before, after)
+
+
+def test_fill_linear_reads_the_aggregate_before_the_sigmoid():
+    """``fill-linear``: the readout takes ``sum_j alpha_ji W_v s_j`` (linear in the rows:
+    one neighbour gives ``W_v s_j`` exactly), the trunk still gets ``sigmoid - 1/2``."""
+    from resform.learning.networks import EncodedMLP
+
+    torch.manual_seed(0)
+    net = EncodedMLP("gat", 3, 4, normalize=False, fuse="fill-linear")
+    so, nb = torch.randn(2, 10), torch.randn(2, 3, 6)
+    mask = torch.tensor([[True, False, False], [False, False, False]])
+    out, agg = net._encode(so, nb, mask)
+    torch.testing.assert_close(agg[0], net.encoder.w_v(nb[0, 0]))
+    torch.testing.assert_close(out[0], torch.sigmoid(agg[0]) - 0.5)
+    assert torch.equal(agg[1], torch.zeros_like(agg[1]))
+    assert torch.equal(out, net.encoder(so, nb, mask))

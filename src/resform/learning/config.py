@@ -60,9 +60,10 @@ class PPOConfig:
                             "this fraction of training; 0 = at once (ours)")
     fuse: str = _f("concat", "how the encoder output meets o1: concat (the paper's "
                    "MLP(o1 || s')) | fill (a jammed follower's blanked link fields are "
-                   "replaced by a learned readout of s'; ours)")
-    aux_coef: float = _f(0.0, "weight of the link estimator's auxiliary loss (needs fuse = "
-                         "fill): the readout of s' regresses the true slot error and leader "
+                   "replaced by a learned readout of s'; ours) | fill-linear (the GAT's "
+                   "readout reads its aggregate before the sigmoid; ours)")
+    aux_coef: float = _f(0.0, "weight of the link estimator's auxiliary loss (needs a fill "
+                         "fuse): the readout of s' regresses the true slot error and leader "
                          "velocity from the neighbours, on every follower's data as if "
                          "jammed; 0 disables (ours)")
     aux_data: str = _f("all", "the auxiliary loss's samples: all (every follower's data, as "

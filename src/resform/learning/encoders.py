@@ -88,18 +88,28 @@ class GATEncoder(nn.Module):
 
     def forward(self, self_obs: torch.Tensor, nbr: torch.Tensor,
                 mask: torch.Tensor) -> torch.Tensor:
+        return self.forward_with_aggregate(self_obs, nbr, mask)[0]
+
+    def forward_with_aggregate(self, self_obs: torch.Tensor, nbr: torch.Tensor,
+                               mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(s', agg)``: the output and the attention-weighted sum
+        ``sum_j alpha_ji W_v s_j`` before the activation, both
+        ``[..., heads * dim]`` and zero for an empty neighbourhood. The aggregate is linear
+        in the neighbour rows, so a linear readout of it can be an exact weighted mean of
+        per-neighbour estimates (the ``fill`` fusion's link estimate reads it)."""
         lead = self_obs.shape[:-1]
         M = nbr.shape[-2]
         alpha = self.attention(self_obs, nbr, mask)  # [..., H, M]
         v = self.w_v(nbr).reshape(*lead, M, self.heads, self.dim).transpose(-2, -3)  # [...,H,M,d]
         agg = (alpha.unsqueeze(-1) * v).sum(-2)  # [..., H, d]
         any_nbr = mask.any(dim=-1, keepdim=True).to(agg.dtype)  # [..., 1]
+        agg = agg.reshape(*lead, self.heads * self.dim) * any_nbr
         if not self.activation:  # ablation: the attention-weighted sum itself
-            return agg.reshape(*lead, self.heads * self.dim) * any_nbr
-        out = torch.sigmoid(agg).reshape(*lead, self.heads * self.dim)
+            return agg, agg
+        out = torch.sigmoid(agg)
         if self.centered:  # sigma(x) - 1/2: a zero aggregate and an empty row both give 0
             out = out - 0.5
-        return out * any_nbr
+        return out * any_nbr, agg
 
 
 class EntityAttentionEncoder(nn.Module):

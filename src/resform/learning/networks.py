@@ -105,7 +105,7 @@ class RunningNorm(nn.Module):
 #: flag (docs/observation.md).
 LINK_FIELDS = slice(3, 9)
 LINK_FLAG = 9
-FUSE_MODES = ("concat", "fill")
+FUSE_MODES = ("concat", "fill", "fill-linear")
 
 
 class EncodedMLP(nn.Module):
@@ -121,6 +121,10 @@ class EncodedMLP(nn.Module):
         changes is that the first layer's weights on the estimate are the weights it uses
         on the link's own values, so the jammed mode trains the normal-mode controller
         instead of a second one beside it. Shapes as the concat.
+        ``"fill-linear"`` (ours): as ``fill``, but the GAT's readout takes the attention
+        aggregate before the sigmoid (``GATEncoder.forward_with_aggregate``), so the
+        estimate can be an exact attention-weighted mean of linear per-neighbour estimates;
+        the trunk still gets the paper's ``s'``. Other encoders: as ``fill``.
     """
 
     def __init__(self, encoder: str, n_max: int, out_dim: int, hidden: int = 256,
@@ -144,7 +148,15 @@ class EncodedMLP(nn.Module):
         elif input_init != "joint":
             raise ValueError(f"input_init must be 'joint' or 'per-group', not {input_init!r}")
         n_link = LINK_FIELDS.stop - LINK_FIELDS.start
-        self.fill = nn.Linear(self.encoder.out_dim, n_link) if fuse == "fill" else None
+        self.fill = nn.Linear(self.encoder.out_dim, n_link) if fuse != "concat" else None
+
+    def _encode(self, self_obs: torch.Tensor, nbr: torch.Tensor,
+                mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The encoder output and what the fill readout reads (see ``fuse``)."""
+        if self.fuse == "fill-linear" and hasattr(self.encoder, "forward_with_aggregate"):
+            return self.encoder.forward_with_aggregate(self_obs, nbr, mask)
+        enc = self.encoder(self_obs, nbr, mask)
+        return enc, enc
 
     def update_normalizer(self, self_obs: torch.Tensor, nbr: torch.Tensor,
                           mask: torch.Tensor) -> None:
@@ -158,9 +170,9 @@ class EncodedMLP(nn.Module):
         if self.normalize:
             self_obs = self.norm_self(self_obs)
             nbr = self.norm_nbr(nbr) * mask.unsqueeze(-1).to(nbr.dtype)
-        enc = self.encoder(self_obs, nbr, mask)
+        enc, feat = self._encode(self_obs, nbr, mask)
         if self.fill is not None:
-            est = self.fill(enc)
+            est = self.fill(feat)
             filled = link * self_obs[..., LINK_FIELDS] + (1.0 - link) * est
             self_obs = torch.cat([self_obs[..., :LINK_FIELDS.start], filled,
                                   self_obs[..., LINK_FIELDS.stop:]], dim=-1)
@@ -185,7 +197,7 @@ class EncodedMLP(nn.Module):
         jammed follower sees, from every follower's data.
         """
         if self.fill is None:
-            raise ValueError("link_estimate_loss needs fuse = 'fill'")
+            raise ValueError("link_estimate_loss needs fuse = 'fill' or 'fill-linear'")
         keep = torch.ones(true_self.shape[-1], dtype=true_self.dtype, device=true_self.device)
         keep[LINK_FIELDS.start:LINK_FLAG + 1] = 0.0  # slot error, leader velocity, flag
         blanked = true_self * keep
@@ -194,7 +206,7 @@ class EncodedMLP(nn.Module):
             blanked = self.norm_self(blanked)
             target = self.norm_self(true_self)[..., LINK_FIELDS]
             nbr = self.norm_nbr(nbr) * mask.unsqueeze(-1).to(nbr.dtype)
-        est = self.fill(self.encoder(blanked, nbr, mask))
+        est = self.fill(self._encode(blanked, nbr, mask)[1])
         has = mask.any(dim=-1).to(est.dtype)
         sq = ((est - target) ** 2).sum(-1)
         return (sq * has).sum() / has.sum().clamp_min(1.0)
