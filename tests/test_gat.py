@@ -297,3 +297,27 @@ def test_fill_linear_reads_the_aggregate_before_the_sigmoid():
     torch.testing.assert_close(out[0], torch.sigmoid(agg[0]) - 0.5)
     assert torch.equal(agg[1], torch.zeros_like(agg[1]))
     assert torch.equal(out, net.encoder(so, nb, mask))
+
+
+def test_estimate_fusion_acts_on_the_estimate_as_if_linked():
+    """``fuse = "estimate"``: a jammed follower with a neighbour gets exactly the action a
+    linked follower would get whose link fields were the estimate; linked rows and jammed
+    rows without a neighbour go through the trunk on their own o1."""
+    from resform.learning.networks import Actor
+
+    torch.manual_seed(0)
+    act = Actor("gat", 3, normalize=False, fuse="estimate")
+    assert act.net.trunk[0].in_features == 10
+    so = torch.randn(3, 10)
+    so[:, 9] = torch.tensor([1.0, 0.0, 0.0])
+    so[1:, 3:9] = 0.0
+    nb = torch.randn(3, 3, 6)
+    mask = torch.tensor([[False] * 3, [True, True, False], [False] * 3])
+    with torch.no_grad():
+        out = act(so, nb, mask)
+        est = act.net.fill(act.net.encoder.forward_with_aggregate(so, nb, mask)[1])
+        as_linked = so.clone()
+        as_linked[1, 3:9] = est[1]
+        as_linked[1, 9] = 1.0
+        want = torch.tanh(act.net.trunk(as_linked))
+    torch.testing.assert_close(out, want)

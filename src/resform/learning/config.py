@@ -61,7 +61,9 @@ class PPOConfig:
     fuse: str = _f("concat", "how the encoder output meets o1: concat (the paper's "
                    "MLP(o1 || s')) | fill (a jammed follower's blanked link fields are "
                    "replaced by a learned readout of s'; ours) | fill-linear (the GAT's "
-                   "readout reads its aggregate before the sigmoid; ours)")
+                   "readout reads its aggregate before the sigmoid; ours) | estimate (the "
+                   "encoder estimates the link fields, the trunk acts on o1 alone, a jammed "
+                   "follower on its estimate as if linked; ours)")
     aux_coef: float = _f(0.0, "weight of the link estimator's auxiliary loss (needs a fill "
                          "fuse): the readout of s' regresses the true slot error and leader "
                          "velocity from the neighbours, on every follower's data as if "

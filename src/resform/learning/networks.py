@@ -105,7 +105,7 @@ class RunningNorm(nn.Module):
 #: flag (docs/observation.md).
 LINK_FIELDS = slice(3, 9)
 LINK_FLAG = 9
-FUSE_MODES = ("concat", "fill", "fill-linear")
+FUSE_MODES = ("concat", "fill", "fill-linear", "estimate")
 
 
 class EncodedMLP(nn.Module):
@@ -125,6 +125,14 @@ class EncodedMLP(nn.Module):
         aggregate before the sigmoid (``GATEncoder.forward_with_aggregate``), so the
         estimate can be an exact attention-weighted mean of linear per-neighbour estimates;
         the trunk still gets the paper's ``s'``. Other encoders: as ``fill``.
+        ``"estimate"`` (ours): the encoder is a state estimator and the trunk a controller
+        of o1 alone, ``MLP(o1*)``. A jammed follower with at least one neighbour acts on
+        ``o1* = [v_i, F agg, 1]``: the link fields replaced by the linear readout of the
+        attention aggregate (as ``fill-linear``) and the link flag up, i.e. exactly as a
+        linked follower would on those values; one without neighbours keeps its blanked
+        o1 (flag down). Measured (docs/design.md): a jammed follower given the true link
+        fields through ``fill``'s flag-down path tracked 1.5-4x worse than through the
+        linked path, so the jammed mode reuses the linked controller.
     """
 
     def __init__(self, encoder: str, n_max: int, out_dim: int, hidden: int = 256,
@@ -142,7 +150,8 @@ class EncodedMLP(nn.Module):
         self.norm_self = RunningNorm(OBS_SELF_DIM, groups=SELF_VECTOR_GROUPS if vec else ())
         self.norm_nbr = RunningNorm(OBS_NBR_DIM, groups=NBR_VECTOR_GROUPS if vec else ())
         self.encoder = make_encoder(encoder, OBS_SELF_DIM, OBS_NBR_DIM, n_max, encoder_dim)
-        self.trunk = mlp(OBS_SELF_DIM + self.encoder.out_dim, hidden, out_dim)
+        trunk_in = OBS_SELF_DIM + (0 if fuse == "estimate" else self.encoder.out_dim)
+        self.trunk = mlp(trunk_in, hidden, out_dim)
         if input_init == "per-group":
             per_group_init(self.trunk[0], OBS_SELF_DIM)
         elif input_init != "joint":
@@ -153,7 +162,8 @@ class EncodedMLP(nn.Module):
     def _encode(self, self_obs: torch.Tensor, nbr: torch.Tensor,
                 mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The encoder output and what the fill readout reads (see ``fuse``)."""
-        if self.fuse == "fill-linear" and hasattr(self.encoder, "forward_with_aggregate"):
+        if self.fuse in ("fill-linear", "estimate") and hasattr(self.encoder,
+                                                                "forward_with_aggregate"):
             return self.encoder.forward_with_aggregate(self_obs, nbr, mask)
         enc = self.encoder(self_obs, nbr, mask)
         return enc, enc
@@ -171,6 +181,8 @@ class EncodedMLP(nn.Module):
             self_obs = self.norm_self(self_obs)
             nbr = self.norm_nbr(nbr) * mask.unsqueeze(-1).to(nbr.dtype)
         enc, feat = self._encode(self_obs, nbr, mask)
+        if self.fuse == "estimate":
+            return self.trunk(self._estimated_self_obs(self_obs, self.fill(feat), link, mask))
         if self.fill is not None:
             est = self.fill(feat)
             filled = link * self_obs[..., LINK_FIELDS] + (1.0 - link) * est
@@ -178,6 +190,19 @@ class EncodedMLP(nn.Module):
                                   self_obs[..., LINK_FIELDS.stop:]], dim=-1)
         return self.trunk(torch.cat([self_obs, enc], dim=-1))
 
+
+    def _estimated_self_obs(self, self_obs: torch.Tensor, est: torch.Tensor,
+                            link: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """``o1*`` of the ``estimate`` fusion (normalised units): rows that are jammed and
+        have a neighbour get the estimate in the link fields and the flag up."""
+        use = (1.0 - link) * mask.any(dim=-1, keepdim=True).to(self_obs.dtype)  # [..., 1]
+        flag_up = torch.ones_like(link)
+        if self.normalize:  # the normalised value of a raised flag
+            flag_up = self.norm_self(torch.ones_like(self_obs))[..., LINK_FLAG:LINK_FLAG + 1]
+        fields = (1.0 - use) * self_obs[..., LINK_FIELDS] + use * est
+        flag = (1.0 - use) * self_obs[..., LINK_FLAG:LINK_FLAG + 1] + use * flag_up
+        return torch.cat([self_obs[..., :LINK_FIELDS.start], fields, flag,
+                          self_obs[..., LINK_FLAG + 1:]], dim=-1)
 
     def link_estimate_loss(self, true_self: torch.Tensor, nbr: torch.Tensor,
                            mask: torch.Tensor) -> torch.Tensor:
@@ -197,7 +222,7 @@ class EncodedMLP(nn.Module):
         jammed follower sees, from every follower's data.
         """
         if self.fill is None:
-            raise ValueError("link_estimate_loss needs fuse = 'fill' or 'fill-linear'")
+            raise ValueError("link_estimate_loss needs a fill or estimate fuse")
         keep = torch.ones(true_self.shape[-1], dtype=true_self.dtype, device=true_self.device)
         keep[LINK_FIELDS.start:LINK_FLAG + 1] = 0.0  # slot error, leader velocity, flag
         blanked = true_self * keep

@@ -466,8 +466,8 @@ def build_trainer(cfg: PPOConfig) -> Trainer:
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     if cfg.aux_coef > 0 and cfg.fuse == "concat":
-        raise ValueError("aux_coef > 0 trains the fill readout: it needs fuse = 'fill' or "
-                         "'fill-linear'")
+        raise ValueError("aux_coef > 0 trains the fill readout: it needs a fill or "
+                         "estimate fuse")
     if cfg.aux_data not in ("all", "jammed"):
         raise ValueError(f"aux_data must be 'all' or 'jammed', not {cfg.aux_data!r}")
     if cfg.aux_coef > 0 and cfg.mode_grad != "sum":
