@@ -72,3 +72,47 @@ def test_numpy_evaluation_matches_the_torch_derivatives():
         np.testing.assert_allclose(got[0], want[0].numpy(), atol=1e-12, err_msg=kind)
         np.testing.assert_allclose(got[1], want[1].numpy(), atol=1e-5, err_msg=kind)
         np.testing.assert_allclose(got[2], want[2].numpy(), atol=1e-3, err_msg=kind)
+
+
+def test_tilt_rotates_the_shape_and_its_derivatives():
+    """``tilt = 90`` about the x axis puts the circle in the vertical x-z plane (y -> z,
+    right-hand rule); velocity and acceleration rotate with it; NumPy agrees."""
+    import numpy as np
+
+    from resform.simulation.trajectories import evaluate_numpy, tilt_matrix
+
+    t = torch.linspace(0.0, 6.0, 61, dtype=torch.float64)
+    flat = Trajectory("circle", {"radius": 2.0, "omega": 1.0})
+    up = Trajectory("circle", {"radius": 2.0, "omega": 1.0, "tilt": 90.0})
+    (p0, v0, a0), (p1, v1, a1) = evaluate(flat, t), evaluate(up, t)
+    torch.testing.assert_close(p1[:, 0], p0[:, 0])
+    torch.testing.assert_close(p1[:, 2], p0[:, 1])
+    torch.testing.assert_close(p1[:, 1], torch.zeros_like(t), atol=1e-12, rtol=0)
+    for flat_d, up_d in ((v0, v1), (a0, a1)):
+        torch.testing.assert_close(up_d[:, 2], flat_d[:, 1])
+    # any axis: an orthonormal rotation, and the paths keep their shape
+    r = torch.tensor(tilt_matrix(37.0, 120.0), dtype=torch.float64)
+    torch.testing.assert_close(r @ r.T, torch.eye(3, dtype=torch.float64))
+    assert abs(float(torch.linalg.det(r)) - 1.0) < 1e-12
+    some = Trajectory("figure_eight", {"scale": 1.2, "omega": 1.0, "tilt": 37.0,
+                                       "tilt_axis": 120.0})
+    base = evaluate(Trajectory("figure_eight", {"scale": 1.2, "omega": 1.0}), t)[0]
+    torch.testing.assert_close(evaluate(some, t)[0], base @ r.T)
+    p_np = evaluate_numpy(some, t.numpy())[0]
+    np.testing.assert_allclose(p_np, (base @ r.T).numpy(), atol=1e-12)
+
+
+def test_tilt_in_a_scenario_file(tmp_path):
+    from resform.simulation.scenario import ScenarioError, load_scenario
+
+    def write(extra: str):
+        f = tmp_path / "s.toml"
+        f.write_text('name = "t"\n[formation]\noffsets = [[0.0, 1.0, 0.0]]\n[leader]\n'
+                     f'trajectory = {{ type = "circle"{extra} }}\n')
+        return f
+
+    sc = load_scenario(write(", tilt = 45.0, tilt_axis = 90"))
+    assert sc.trajectories[0].params["tilt"] == 45.0
+    assert "tilt" not in load_scenario(write("")).trajectories[0].params
+    with pytest.raises(ScenarioError, match="tilt"):
+        load_scenario(write(", tilt = 400.0"))

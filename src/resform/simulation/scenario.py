@@ -189,7 +189,7 @@ def _spawn(d: dict | None, path: str, default: SpawnRegion) -> SpawnRegion:
 
 
 def _trajectory(d: Any, path: str) -> Trajectory:
-    from resform.simulation.trajectories import TRAJECTORY_PARAMS
+    from resform.simulation.trajectories import TILT_PARAMS, TRAJECTORY_PARAMS
 
     if not isinstance(d, dict):
         _fail(path, f"expected a table, got {type(d).__name__}")
@@ -197,10 +197,15 @@ def _trajectory(d: Any, path: str) -> Trajectory:
     if ttype not in TRAJECTORY_TYPES:
         _fail(f"{path}.type", f"must be one of {', '.join(TRAJECTORY_TYPES)}, got {ttype!r}")
     defaults = TRAJECTORY_PARAMS[ttype]
-    _check_keys(d, {"type", *defaults}, f"{path}.")
+    _check_keys(d, {"type", *defaults, *TILT_PARAMS}, f"{path}.")
     params = {}
     for key, dflt in defaults.items():
         params[key] = _number(d, key, f"{path}.", default=dflt)
+    for key in TILT_PARAMS:  # kept only when given, so untilted scenarios read as before
+        if key in d:
+            params[key] = _number(d, key, f"{path}.")
+            if not -360.0 <= params[key] <= 360.0:
+                _fail(f"{path}.{key}", f"must be in [-360, 360] degrees, got {params[key]!r}")
     for key in ("radius", "side", "length", "scale", "period", "speed", "omega"):
         if key in params and params[key] <= 0:
             _fail(f"{path}.{key}", f"must be > 0, got {params[key]!r}")

@@ -16,6 +16,10 @@ t = 0).
 | ``lemniscate`` | x = a c/(1+s^2), y = a c s/(1+s^2), z = a c; c, s = cos, sin(wt) | a 1.2, w 1 |
 | ``hover`` | constant | none |
 
+Every type also takes ``tilt`` (degrees, default 0) and ``tilt_axis`` (degrees, default 0):
+the shape rotated by ``tilt`` about the horizontal axis at azimuth ``tilt_axis`` from +x, so
+that, e.g., a circle can be flown in a vertical plane.
+
 The square's per-side profile has zero velocity at each corner, so the leader's
 acceleration stays bounded (a constant-speed square has infinite corner acceleration).
 """
@@ -48,13 +52,45 @@ _CORNERS = ((0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0))
 _DIRS = ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))
 
 
+#: Optional parameters of every trajectory type: the shape rotated by ``tilt`` degrees
+#: about the horizontal axis at azimuth ``tilt_axis`` degrees from +x (right-hand rule), so
+#: a planar path can fly in a tilted or vertical plane.
+TILT_PARAMS = ("tilt", "tilt_axis")
+
+
+def tilt_matrix(tilt_deg: float, axis_deg: float) -> list[list[float]]:
+    """Rotation by ``tilt_deg`` about the unit axis ``(cos a, sin a, 0)`` (Rodrigues)."""
+    th, az = math.radians(tilt_deg), math.radians(axis_deg)
+    ux, uy = math.cos(az), math.sin(az)
+    c, s, k = math.cos(th), math.sin(th), 1.0 - math.cos(th)
+    return [[c + ux * ux * k, ux * uy * k, uy * s],
+            [ux * uy * k, c + uy * uy * k, -ux * s],
+            [-uy * s, ux * s, c]]
+
+
 def position_function(traj: Trajectory) -> PositionFn:
     """The closed form ``f(t)``: ``t`` of shape ``[T]`` (seconds) -> ``[T, 3]`` (metres).
 
     Written against the array API (``array_api_compat``): ``t`` may be a torch tensor (the
     simulator, differentiated by :func:`evaluate`) or a NumPy array (the flight runtime,
-    see :func:`evaluate_numpy`); the result is of the same kind.
+    see :func:`evaluate_numpy`); the result is of the same kind. A ``tilt`` parameter
+    rotates the shape (:data:`TILT_PARAMS`).
     """
+    base = _shape_function(traj)
+    tilt = traj.params.get("tilt", 0.0)
+    if not tilt:
+        return base
+    rot_t = [list(r) for r in zip(*tilt_matrix(tilt, traj.params.get("tilt_axis", 0.0)),
+                                 strict=True)]  # R^T: rows of f(t) times R^T = (R f)^T
+
+    def tilted(t: Any) -> Any:
+        xp = array_namespace(t)
+        return xp.matmul(base(t), xp.asarray(rot_t, dtype=t.dtype, device=t.device))
+
+    return tilted
+
+
+def _shape_function(traj: Trajectory) -> PositionFn:
     p = traj.params
 
     def stack(t: Any, x: Any, y: Any, z: Any) -> Any:
