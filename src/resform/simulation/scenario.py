@@ -30,6 +30,8 @@ BUILTIN_MISSIONS = (
     "figure-eight",
     "lemniscate",
 )
+#: Built-in training scenarios (docs/scenarios.md).
+TRAINING_SCENARIOS = ("train", "train-tilt")
 
 
 class ScenarioError(ValueError):
@@ -394,7 +396,7 @@ def load_scenario(source: str | Path) -> Scenario:
         ScenarioError: unknown name, unreadable file, TOML syntax error, or a bad field.
     """
     src = str(source)
-    if src in BUILTIN_MISSIONS or src == "train":
+    if src in BUILTIN_MISSIONS or src in TRAINING_SCENARIOS:
         text = resources.files("resform.simulation").joinpath(f"scenarios/{src}.toml").read_text()
         name = src
     else:
