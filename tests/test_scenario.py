@@ -8,6 +8,7 @@ import pytest
 
 from resform.simulation.scenario import (
     BUILTIN_MISSIONS,
+    TRAINING_SCENARIOS,
     ScenarioError,
     load_scenario,
     scenario_to_dict,
@@ -15,7 +16,7 @@ from resform.simulation.scenario import (
 )
 
 
-@pytest.mark.parametrize("name", [*BUILTIN_MISSIONS, "train"])
+@pytest.mark.parametrize("name", [*BUILTIN_MISSIONS, *TRAINING_SCENARIOS])
 def test_builtin_missions_load(name):
     s = load_scenario(name)
     assert s.n_followers == 6
