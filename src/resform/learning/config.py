@@ -19,7 +19,8 @@ def _f(default: Any, help: str) -> Any:  # noqa: A002 - mirrors argparse
 class PPOConfig:
     """PPO on the batched simulator, one policy shared by every follower."""
 
-    scenario: str = _f("train", "training scenario: built-in name or TOML file")
+    scenario: str = _f("train-tilt", "training scenario: built-in name (train-tilt, the "
+                       "shipped policies'; train, the paper's planar pool) or TOML file")
     encoder: str = _f("gat", "neighbour encoder: gat | gat-sigmoid | gat-linear | entity | "
                       "mlp (attention-free)")
     critic_encoder: str = _f("", "the critic's encoder when it differs from the actor's "
@@ -68,6 +69,11 @@ class PPOConfig:
                          "fuse): the readout of s' regresses the true slot error and leader "
                          "velocity from the neighbours, on every follower's data as if "
                          "jammed; 0 disables (ours)")
+    jammed_policy_loss: bool = _f(True, "jammed decisions count in the actor's clipped "
+                                  "surrogate; off, the actor learns from linked decisions only "
+                                  "(with fuse = estimate the jammed follower then runs the "
+                                  "linked controller on an estimate trained by the auxiliary "
+                                  "loss alone; ours)")
     aux_data: str = _f("all", "the auxiliary loss's samples: all (every follower's data, as "
                        "if jammed) | jammed (the jammed decisions only: the conditions the "
                        "estimate is used in, neighbours that hold their slots) (ours)")
@@ -90,7 +96,8 @@ class PPOConfig:
 class SACConfig:
     """SAC (attention-free by default) for the paper's SAC column."""
 
-    scenario: str = _f("train", "training scenario: built-in name or TOML file")
+    scenario: str = _f("train-tilt", "training scenario: built-in name (train-tilt, the "
+                       "shipped policies'; train, the paper's planar pool) or TOML file")
     encoder: str = _f("mlp", "neighbour encoder: mlp (the paper's SAC has no attention)")
     total_steps: int = _f(3_000_000, "agent-steps to train for")
     seed: int = _f(0, "seed")
