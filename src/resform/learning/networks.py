@@ -5,6 +5,11 @@ The actor's output is ``tanh``-bounded (4 = velocity command xyz + yaw rate, nor
 style). The critic has the same trunk shape, its own encoder and one output. The
 attention-free baselines use the ``mlp`` (flatten) encoder.
 
+``fuse`` chooses how the encoder meets o1 (:class:`EncodedMLP`): the paper's concat, or
+(ours) the link estimator of docs/design.md, where the encoder estimates the jammed
+follower's blanked link fields and the trunk acts on them; the shipped GAT uses
+``fuse = "estimate"`` (trunk ``MLP(o1*)``).
+
 Shapes: self_obs ``[..., 10]``, nbr ``[..., M, 6]``, mask ``[..., M]`` bool;
 actor mean ``[..., 4]``; critic value ``[...]``.
 """
