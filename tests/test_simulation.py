@@ -202,3 +202,7 @@ def test_link_truth_is_the_unjammed_unmasked_observation():
     # the buffer is the sensed one: equal to the observation's where the follower is jammed
     assert torch.equal(truth.nbr_mask, out.meas.nbr_mask)
     torch.testing.assert_close(truth.nbr_obs[jammed], out.obs.nbr_obs[jammed])
+    # from the step's measurements: the same values without measuring again
+    again = link_truth(params, out.state, out.meas)
+    for a, b in zip(truth, again, strict=True):
+        torch.testing.assert_close(a, b)

@@ -317,7 +317,7 @@ class Trainer:
             buf["logp"][t] = gaussian_log_prob(mean, log_std, action).reshape(n)
             buf["value"][t] = value.reshape(n)
             if cfg.aux_coef > 0:
-                truth = link_truth(self.params, self.out.state)
+                truth = link_truth(self.params, self.out.state, self.out.meas)
                 buf["aux_self"][t] = truth.self_obs.reshape(n, -1)
                 buf["aux_nbr"][t] = truth.nbr_obs.reshape(n, M, -1)
                 buf["aux_mask"][t] = truth.nbr_mask.reshape(n, M)
@@ -384,7 +384,11 @@ class Trainer:
                 logp = gaussian_log_prob(mean, self.actor.log_std, flat["action"][idx])
                 ent = gaussian_entropy(self.actor.log_std).expand(idx.shape[0])
                 val = self.critic(so, nb, mk)
-                loss = ppo_loss(logp, flat["logp"][idx], adv[idx], val, flat["value"][idx],
+                adv_b = adv[idx]
+                if not cfg.jammed_policy_loss:  # surrogate from linked decisions only
+                    linked = so[:, LINK_FLAG] != 0
+                    adv_b = adv_b * linked / linked.float().mean().clamp_min(1e-8)
+                loss = ppo_loss(logp, flat["logp"][idx], adv_b, val, flat["value"][idx],
                                 ret[idx], ent, clip, beta, cfg.value_coef)
                 self.opt.zero_grad(set_to_none=True)
                 if cfg.aux_coef > 0:  # the link estimators of actor and critic (fuse = fill)

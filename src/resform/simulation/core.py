@@ -248,7 +248,8 @@ def _observe(params: SimParams, state: SimState, follower_acc: torch.Tensor,
     return meas, obs, reward, metrics
 
 
-def link_truth(params: SimParams, state: SimState) -> PolicyObservation:
+def link_truth(params: SimParams, state: SimState,
+               meas: Measurements | None = None) -> PolicyObservation:
     """What every follower would observe with the leader link up and the neighbour buffer
     always filled: ``self_obs`` holds the true slot error and leader velocity, ``nbr_obs`` /
     ``nbr_mask`` every sensed neighbour, whatever the attack and the dual mode.
@@ -256,10 +257,18 @@ def link_truth(params: SimParams, state: SimState) -> PolicyObservation:
     Privileged training data (ours): the targets of the link estimator's auxiliary loss
     (``PPOConfig.aux_coef``); never an input of a policy. Shapes as the observation:
     ``[B, F, 10]``, ``[B, F, N_max, 6]``, ``[B, F, N_max]``.
+
+    ``meas``: the measurements of ``state`` when at hand (a step's output): the neighbours
+    do not depend on the link, so only the link fields are restored instead of measuring
+    again (same values).
     """
     scen = params.scenario
     B, F = state.pos.shape[0], scen.n_followers
     up = torch.ones(B, F, dtype=torch.bool, device=state.pos.device)
+    if meas is not None:
+        return policy_observation(meas._replace(
+            link_up=up, leader_rel=state.pos[:, 1:] - state.pos[:, :1],
+            leader_vel=state.vel[:, :1].expand(B, F, 3)), dual_mode=False)
     meas = measure(state.pos, state.vel, state.leader_acc, up, params.offsets_all,
                    scen.comm_range, scen.n_max, self_mask=params.follower_self)
     return policy_observation(meas, dual_mode=False)
