@@ -49,10 +49,10 @@ def tiny(tmp_path):
     return str(p)
 
 
-def _ppo_cfg(scenario: str, steps: int) -> PPOConfig:
+def _ppo_cfg(scenario: str, steps: int, **extra) -> PPOConfig:
     # update = 2 envs x 3 followers x 16 steps = 96 agent-steps
     return PPOConfig(scenario=scenario, encoder="gat", total_steps=steps, n_envs=2, horizon=16,
-                     batch_size=32, epochs=2, hidden=32, checkpoints=3, seed=3)
+                     batch_size=32, epochs=2, hidden=32, checkpoints=3, seed=3, **extra)
 
 
 def _weights(run) -> dict[str, torch.Tensor]:
@@ -80,6 +80,19 @@ def test_exact_resume_ppo(tiny, tmp_path):
     rows = (part / "train_log.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 4
     assert json.loads((part / "config.json").read_text())["total_steps"] == 96 * 4
+
+
+def test_exact_resume_with_the_link_estimator(tiny, tmp_path):
+    """The shipped GAT's options (``estimate`` + auxiliary loss): after a resume the
+    privileged targets are measured from the saved state (no step output at hand), and the
+    run still equals the uninterrupted one."""
+    extra = {"fuse": "estimate", "aux_coef": 1.0}
+    full, part = tmp_path / "full", tmp_path / "part"
+    train_ppo(_ppo_cfg(tiny, 96 * 3, **extra), full, progress=False)
+    train_ppo(_ppo_cfg(tiny, 96 * 3, **extra), part, stop_after=96, progress=False)
+    train_ppo(_ppo_cfg(tiny, 0, **extra), part, resume=True, progress=False)
+    a, b = _weights(full), _weights(part)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_exact_resume_sac(tiny, tmp_path):
