@@ -711,3 +711,25 @@ def test_calibrate_rc_recovers_the_fake_gain() -> None:
     assert "land" in fake.received()
 
 
+
+
+def test_sigint_handler_only_counts(rig_factory, simple_policy: OnnxPolicy) -> None:
+    """The handler may interrupt the main thread while it holds the flight log's lock (a
+    deadlock seen in CI when the handler itself logged the landing request), so it only
+    counts; the loop acts on the count: the first Ctrl-C lands all, the second is the
+    emergency, each once."""
+    rig = rig_factory(natnet=False, mission={"duration": 6.0})
+    rt = rig.runtime(simple_policy, "sigint_count")
+    calls: list[str] = []
+    rt.request_land = lambda reason="": calls.append("land:" + reason)  # type: ignore[method-assign]
+    rt.request_emergency = lambda reason="": calls.append("emergency:" + reason)  # type: ignore[method-assign]
+    rt._sigint(signal.SIGINT, None)
+    assert calls == []
+    rt._handle_sigints()
+    rt._handle_sigints()
+    assert calls == ["land:sigint"]
+    rt._sigint(signal.SIGINT, None)
+    assert calls == ["land:sigint"]
+    rt._handle_sigints()
+    rt._handle_sigints()
+    assert calls == ["land:sigint", "emergency:sigint_twice"]

@@ -470,7 +470,8 @@ class FlightRuntime:
         self.ticks = 0
         self.overruns = 0
         self.tick_compute_s = math.nan
-        self._sigints = 0
+        self._sigints = 0  # Ctrl-C count (the signal handler only counts)
+        self._sigint_level = 0  # acted on: 1 land requested, 2 emergency requested
         self._send_failed: set[int] = set()
         self._err_sum = np.zeros(n - 1)
         self._err_max = np.zeros(n - 1)
@@ -823,11 +824,22 @@ class FlightRuntime:
                 link.emergency()
 
     def _sigint(self, signum: int, frame: Any) -> None:
-        """First Ctrl-C: land all; a second one: emergency (motors off)."""
+        """First Ctrl-C: land all; a second one: emergency (motors off).
+
+        Only counts: Python runs a handler in the main thread between two bytecodes, possibly
+        while that thread holds a lock (the flight log's, mid-record), so acting here could
+        deadlock on it. The control loop acts on the count before its next tick
+        (:meth:`_handle_sigints`, within one control period)."""
         self._sigints += 1
-        if self._sigints >= 2:
+
+    def _handle_sigints(self) -> None:
+        """Act on the Ctrl-C count once per level: 1 lands all, 2 is the emergency."""
+        n = self._sigints
+        if n >= 2 and self._sigint_level < 2:
+            self._sigint_level = 2
             self.request_emergency("sigint_twice")
-        else:
+        elif n == 1 and self._sigint_level < 1:
+            self._sigint_level = 1
             self.request_land("sigint")
 
     def _stdin_loop(self) -> None:
@@ -848,6 +860,7 @@ class FlightRuntime:
         period = 1.0 / self.cfg.control.control_hz
         next_t = self.clock()
         while True:
+            self._handle_sigints()
             if self.safety.emergency:
                 self._emergency_links()
                 return
