@@ -164,6 +164,13 @@ class EncodedMLP(nn.Module):
         n_link = LINK_FIELDS.stop - LINK_FIELDS.start
         self.fill = nn.Linear(self.encoder.out_dim, n_link) if fuse != "concat" else None
 
+    def _normalized(self, self_obs: torch.Tensor, nbr: torch.Tensor,
+                    mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both inputs normalised (padding rows kept zero); unchanged without ``normalize``."""
+        if not self.normalize:
+            return self_obs, nbr
+        return self.norm_self(self_obs), self.norm_nbr(nbr) * mask.unsqueeze(-1).to(nbr.dtype)
+
     def _encode(self, self_obs: torch.Tensor, nbr: torch.Tensor,
                 mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The encoder output and what the fill readout reads (see ``fuse``)."""
@@ -182,9 +189,7 @@ class EncodedMLP(nn.Module):
     def forward(self, self_obs: torch.Tensor, nbr: torch.Tensor,
                 mask: torch.Tensor) -> torch.Tensor:
         link = self_obs[..., LINK_FLAG:LINK_FLAG + 1]  # raw 1 / 0, before normalisation
-        if self.normalize:
-            self_obs = self.norm_self(self_obs)
-            nbr = self.norm_nbr(nbr) * mask.unsqueeze(-1).to(nbr.dtype)
+        self_obs, nbr = self._normalized(self_obs, nbr, mask)
         enc, feat = self._encode(self_obs, nbr, mask)
         if self.fuse == "estimate":
             return self.trunk(self._estimated_self_obs(self_obs, self.fill(feat), link, mask))
@@ -194,7 +199,6 @@ class EncodedMLP(nn.Module):
             self_obs = torch.cat([self_obs[..., :LINK_FIELDS.start], filled,
                                   self_obs[..., LINK_FIELDS.stop:]], dim=-1)
         return self.trunk(torch.cat([self_obs, enc], dim=-1))
-
 
     def _estimated_self_obs(self, self_obs: torch.Tensor, est: torch.Tensor,
                             link: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -211,9 +215,10 @@ class EncodedMLP(nn.Module):
 
     def link_estimate_loss(self, true_self: torch.Tensor, nbr: torch.Tensor,
                            mask: torch.Tensor) -> torch.Tensor:
-        """Auxiliary loss of the ``fill`` readout (ours, ``PPOConfig.aux_coef``): the squared
-        error of the link-field estimate ``F s'`` against the true link fields, both in
-        normalised units, as if every follower were jammed.
+        """Auxiliary loss of the link readout (ours, ``PPOConfig.aux_coef``): the squared
+        error of the link-field estimate (``F s'``, or ``F agg`` for ``fill-linear`` and
+        ``estimate``) against the true link fields, both in normalised units, as if every
+        follower were jammed.
 
         Args:
             true_self: ``[..., 10]`` o1 with the link up (the true slot error and leader
@@ -230,12 +235,8 @@ class EncodedMLP(nn.Module):
             raise ValueError("link_estimate_loss needs a fill or estimate fuse")
         keep = torch.ones(true_self.shape[-1], dtype=true_self.dtype, device=true_self.device)
         keep[LINK_FIELDS.start:LINK_FLAG + 1] = 0.0  # slot error, leader velocity, flag
-        blanked = true_self * keep
-        target = true_self[..., LINK_FIELDS]
-        if self.normalize:
-            blanked = self.norm_self(blanked)
-            target = self.norm_self(true_self)[..., LINK_FIELDS]
-            nbr = self.norm_nbr(nbr) * mask.unsqueeze(-1).to(nbr.dtype)
+        target = (self.norm_self(true_self) if self.normalize else true_self)[..., LINK_FIELDS]
+        blanked, nbr = self._normalized(true_self * keep, nbr, mask)
         est = self.fill(self._encode(blanked, nbr, mask)[1])
         has = mask.any(dim=-1).to(est.dtype)
         sq = ((est - target) ** 2).sum(-1)

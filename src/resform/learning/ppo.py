@@ -391,7 +391,7 @@ class Trainer:
                 loss = ppo_loss(logp, flat["logp"][idx], adv_b, val, flat["value"][idx],
                                 ret[idx], ent, clip, beta, cfg.value_coef)
                 self.opt.zero_grad(set_to_none=True)
-                if cfg.aux_coef > 0:  # the link estimators of actor and critic (fuse = fill)
+                if cfg.aux_coef > 0:  # the link estimators of actor and critic
                     a_so, a_nb, a_mk = (flat["aux_self"][idx], flat["aux_nbr"][idx],
                                         flat["aux_mask"][idx])
                     if cfg.aux_data == "jammed":  # link flag down at the decision
