@@ -179,3 +179,40 @@ def test_auxiliary_loss_config_is_checked():
     with pytest.raises(ValueError, match="aux_data"):
         build_trainer(PPOConfig(total_steps=20_000, n_envs=2, horizon=8, fuse="fill",
                                 aux_coef=1.0, aux_data="some"))
+
+
+def test_std_cap_schedule_by_hand():
+    """``std_final``: the cap falls linearly from the initial std to ``std_final``; a learned
+    std below the cap is kept; 0 leaves the learned std alone."""
+    from resform.learning.ppo import capped_log_std
+
+    s0 = 1.0 / 3.0
+    ls = torch.log(torch.tensor([s0, 0.05, 1.0]))
+    half = capped_log_std(ls, math.log(s0), 0.05, 0.5).exp()
+    cap = s0 + (0.05 - s0) * 0.5
+    assert torch.allclose(half, torch.tensor([cap, 0.05, cap]))
+    assert torch.allclose(capped_log_std(ls, math.log(s0), 0.05, 1.0).exp(),
+                          torch.tensor([0.05, 0.05, 0.05]))
+    assert torch.equal(capped_log_std(ls, math.log(s0), 0.0, 0.9), ls)
+
+
+def test_std_cap_is_what_the_rollout_samples_with():
+    """Late in a run the rollout's log-probabilities use the capped std, and the update
+    reports that std: the logged ``std`` is the cap, not the learned parameter."""
+    from resform.learning.config import PPOConfig
+    from resform.learning.ppo import build_trainer, gaussian_log_prob
+
+    cfg = PPOConfig(scenario="circle", total_steps=20_000, n_envs=2, horizon=8, batch_size=32,
+                    std_final=0.05, normalize=False)  # the mean does not move after collect
+    tr = build_trainer(cfg)
+    tr.update = tr.n_updates - 1  # the last iteration: cap near std_final
+    frac = tr.steps_done / cfg.total_steps
+    cap = (1 / 3) + (0.05 - 1 / 3) * frac
+    buf = tr.collect()
+    n = buf["action"].shape[1]
+    mean = tr.actor(buf["self_obs"][0], buf["nbr_obs"][0], buf["nbr_mask"][0])
+    want = gaussian_log_prob(mean, torch.full((4,), math.log(cap)), buf["action"][0])
+    assert torch.allclose(buf["logp"][0], want.reshape(n), atol=1e-5)
+    assert tr.update_policy(buf)["std"] == pytest.approx(cap, rel=1e-5)
+    with pytest.raises(ValueError, match="std_final"):
+        build_trainer(PPOConfig(total_steps=20_000, n_envs=2, horizon=8, std_final=0.5))

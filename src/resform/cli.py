@@ -186,7 +186,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "gat-linear, entity, mlp (default for sac), mlp-pad64")
     tr.add_argument("--steps", type=int, help="agent-steps (default 3,000,000)")
     tr.add_argument("--seed", type=int)
-    tr.add_argument("--scenario", help="training scenario name or TOML file (default: train-tilt)")
+    tr.add_argument("--scenario",
+                    help="training scenario name or TOML file (default: train-tilt30)")
     tr.add_argument("--out", help="run directory (must not hold a run already)")
     tr.add_argument("--resume", metavar="DIR", help="continue the run in DIR exactly")
     tr.add_argument("--stop-after", type=int, metavar="N",

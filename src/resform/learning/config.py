@@ -19,8 +19,9 @@ def _f(default: Any, help: str) -> Any:  # noqa: A002 - mirrors argparse
 class PPOConfig:
     """PPO on the batched simulator, one policy shared by every follower."""
 
-    scenario: str = _f("train-tilt", "training scenario: built-in name (train-tilt, the "
-                       "shipped policies'; train, the paper's planar pool) or TOML file")
+    scenario: str = _f("train-tilt30", "training scenario: built-in name (train-tilt30, the "
+                       "shipped policies'; train-tilt, 15 deg copies; train, the paper's "
+                       "planar pool) or TOML file")
     encoder: str = _f("gat", "neighbour encoder: gat | gat-sigmoid | gat-linear | entity | "
                       "mlp (attention-free)")
     critic_encoder: str = _f("", "the critic's encoder when it differs from the actor's "
@@ -47,6 +48,10 @@ class PPOConfig:
                          "option; on, see docs/design.md)")
     init_log_std: float = _f(math.log(1.0 / 3.0), "initial log-std of the Gaussian policy "
                              "(ML-Agents' std 1 on its [-3, 3] action scale)")
+    std_final: float = _f(0.0, "exploration schedule (ours): when > 0 the policy's std is "
+                          "capped by a bound falling linearly from exp(init_log_std) at the "
+                          "start to std_final at the end of training (the learned log-std "
+                          "moves freely below it); 0: ML-Agents' learned std alone")
     mode_grad: str = _f("sum", "gradient of a minibatch: sum (the usual loss) | project "
                         "(the jammed decisions' part projected off the linked part where "
                         "they conflict, one-way PCGrad; ours)")
@@ -96,8 +101,9 @@ class PPOConfig:
 class SACConfig:
     """SAC (attention-free by default) for the paper's SAC column."""
 
-    scenario: str = _f("train-tilt", "training scenario: built-in name (train-tilt, the "
-                       "shipped policies'; train, the paper's planar pool) or TOML file")
+    scenario: str = _f("train-tilt30", "training scenario: built-in name (train-tilt30, the "
+                       "shipped policies'; train-tilt, 15 deg copies; train, the paper's "
+                       "planar pool) or TOML file")
     encoder: str = _f("mlp", "neighbour encoder: mlp (the paper's SAC has no attention)")
     total_steps: int = _f(3_000_000, "agent-steps to train for")
     seed: int = _f(0, "seed")

@@ -173,6 +173,19 @@ def linear_decay(initial: float, minimum: float, fraction: float, schedule: str)
     return max(minimum, initial - (initial - minimum) * min(max(fraction, 0.0), 1.0))
 
 
+def capped_log_std(log_std: torch.Tensor, init_log_std: float, std_final: float,
+                   fraction: float) -> torch.Tensor:
+    """The exploration schedule of ``PPOConfig.std_final`` (ours): ``log_std`` bounded above
+    by the log of a cap that falls linearly from ``exp(init_log_std)`` at fraction 0 to
+    ``std_final`` at fraction 1; unchanged when ``std_final <= 0``. Where the cap binds,
+    the learned parameter gets no gradient (it is the cap that acts)."""
+    if std_final <= 0.0:
+        return log_std
+    s0 = math.exp(init_log_std)
+    cap = s0 + (std_final - s0) * min(max(fraction, 0.0), 1.0)
+    return torch.clamp(log_std, max=math.log(cap))
+
+
 def gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
     """Joint log-density of a diagonal Gaussian, summed over the last dim."""
     var = torch.exp(2 * log_std)
@@ -248,6 +261,14 @@ class Trainer:
     def steps_done(self) -> int:
         return self.update * self.update_size
 
+    def _log_std(self) -> torch.Tensor:
+        """The policy's log-std now: the learned one under the ``std_final`` cap. Constant
+        within an iteration (``steps_done`` moves after the update), so the rollout's and
+        the update's log-probabilities use the same value."""
+        frac = self.steps_done / max(self.cfg.total_steps, 1)
+        return capped_log_std(self.actor.log_std, self.cfg.init_log_std, self.cfg.std_final,
+                              frac)
+
     # -- environment -----------------------------------------------------------------
 
     def attack_scale(self) -> float:
@@ -301,7 +322,7 @@ class Trainer:
             buf["aux_self"] = torch.zeros_like(buf["self_obs"])
             buf["aux_nbr"] = torch.zeros_like(buf["nbr_obs"])
             buf["aux_mask"] = torch.zeros_like(buf["nbr_mask"])
-        log_std = self.actor.log_std
+        log_std = self._log_std()
         std = log_std.exp()
         value = self._values(self.out.obs)
         dp = cfg.decision_period
@@ -381,8 +402,9 @@ class Trainer:
                 idx = perm[s:s + cfg.batch_size]
                 so, nb, mk = flat["self_obs"][idx], flat["nbr_obs"][idx], flat["nbr_mask"][idx]
                 mean = self.actor(so, nb, mk)
-                logp = gaussian_log_prob(mean, self.actor.log_std, flat["action"][idx])
-                ent = gaussian_entropy(self.actor.log_std).expand(idx.shape[0])
+                log_std = self._log_std()
+                logp = gaussian_log_prob(mean, log_std, flat["action"][idx])
+                ent = gaussian_entropy(log_std).expand(idx.shape[0])
                 val = self.critic(so, nb, mk)
                 adv_b = adv[idx]
                 if not cfg.jammed_policy_loss:  # surrogate from linked decisions only
@@ -419,7 +441,7 @@ class Trainer:
                for k, v in stats.items()}
         out["loss_aux"] = sum(aux_losses) / len(aux_losses) if aux_losses else float("nan")
         out.update(lr=lr, clip_eps=clip, beta=beta,
-                   std=float(self.actor.log_std.detach().exp().mean()))
+                   std=float(self._log_std().detach().exp().mean()))
         return out
 
     # -- persistence -----------------------------------------------------------------
@@ -474,6 +496,9 @@ def build_trainer(cfg: PPOConfig) -> Trainer:
                          "estimate fuse")
     if cfg.aux_data not in ("all", "jammed"):
         raise ValueError(f"aux_data must be 'all' or 'jammed', not {cfg.aux_data!r}")
+    if cfg.std_final < 0 or (cfg.std_final > 0 and cfg.std_final > math.exp(cfg.init_log_std)):
+        raise ValueError(f"std_final must be 0 (off) or in (0, exp(init_log_std)], "
+                         f"not {cfg.std_final}")
     if cfg.aux_coef > 0 and cfg.mode_grad != "sum":
         raise ValueError("aux_coef > 0 needs mode_grad = 'sum' (project sets the gradients)")
     scen = load_scenario(cfg.scenario)

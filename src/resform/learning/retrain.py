@@ -28,15 +28,17 @@ from resform.learning.sac import train_sac
 
 def shipped_configs() -> dict[str, PPOConfig | SACConfig]:
     """The configurations of the shipped ``gat``, ``ppo`` (attention-free) and ``sac``."""
-    # All three learn on the same scenario: the paper's pool plus tilted copies of it
-    # (train-tilt, docs/scenarios.md), so that none of them meets vertical motion first on
-    # the unseen 3D lemniscate. The GAT is the link estimator of docs/design.md.
+    # All three learn on the same scenario: the paper's pool plus randomly oriented copies
+    # of it (train-tilt30, docs/scenarios.md), so that none of them meets vertical motion
+    # first on the unseen 3D lemniscate. Both PPO learners share the exploration schedule
+    # (std_final, docs/design.md); the GAT is the link estimator of docs/design.md.
     return {
-        "gat": PPOConfig(encoder="gat", scenario="train-tilt", fuse="estimate", aux_coef=1.0),
-        "ppo": PPOConfig(encoder="mlp", scenario="train-tilt"),
+        "gat": PPOConfig(encoder="gat", scenario="train-tilt30", fuse="estimate",
+                         aux_coef=1.0, std_final=0.05),
+        "ppo": PPOConfig(encoder="mlp", scenario="train-tilt30", std_final=0.05),
         # 10 updates of 1024 per 10 agent-steps cost ~5 ms per agent-step on 2 cores:
         # 3 M steps would take about 4 h per seed, so the SAC baseline trains 100 k.
-        "sac": SACConfig(encoder="mlp", total_steps=100_000, scenario="train-tilt"),
+        "sac": SACConfig(encoder="mlp", total_steps=100_000, scenario="train-tilt30"),
     }
 
 

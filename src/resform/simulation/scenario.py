@@ -31,7 +31,7 @@ BUILTIN_MISSIONS = (
     "lemniscate",
 )
 #: Built-in training scenarios (docs/scenarios.md).
-TRAINING_SCENARIOS = ("train", "train-tilt")
+TRAINING_SCENARIOS = ("train", "train-tilt", "train-tilt30")
 
 
 class ScenarioError(ValueError):
