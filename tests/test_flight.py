@@ -342,7 +342,7 @@ def test_nominal_paper_flight(rig_factory, gat_policy: OnnxPolicy, tmp_path: Pat
     Bounds, per follower, over the mission (formation error ||p_i - p_1 - p*_1i||):
 
     * f3, f4, f5 (leader link always up): mean < 0.30 m, and < 0.45 m at every tick after
-      2 s of settling. The simulator gives this policy 0.14 m mean / 0.23 m max on the same
+      2 s of settling. The simulator gives this policy 0.08 m mean / 0.09 m max on the same
       scenario (``resform.evaluation`` rollout of one 20 s episode: this formation, path
       and jammer, leader at (0, -1.5, 1), followers on their slots); the paper's GAT
       column is 0.20-0.30 m on the trained missions and this formation is unseen; the
@@ -351,8 +351,8 @@ def test_nominal_paper_flight(rig_factory, gat_policy: OnnxPolicy, tmp_path: Pat
       slot than to any other (spacing 0.8 m).
     * f2, jammed while within 3 m of the jammer (a quarter of the flight): its only
       neighbour in formation, f3, sits exactly at d_c = 0.8 m, so most of the time it is
-      blind and drifts (the simulator: 0.51 m mean, 0.95 m max over the episode, jammed
-      59 % of it; the previously shipped GAT seed drifted to 2.1 m). Bound:
+      blind and drifts (the simulator: 0.21 m mean, 1.03 m max over the episode, jammed
+      60 % of it; an earlier shipped GAT seed drifted to 2.1 m). Bound:
       mean < 0.80 m and max < 1.60 m (two slot spacings: it stays with the formation and
       comes back when the link returns).
     """
