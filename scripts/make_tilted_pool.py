@@ -52,8 +52,9 @@ def main() -> int:
     text = re.sub(r"trajectories = \[.*?\n\]", lambda _: pool, base, flags=re.S)
     text = re.sub(r'^name = ".*"$', f'name = "{a.name}"', text, flags=re.M)
     desc = (f"Training with randomly oriented paths: the paper's five planar shapes plus "
-            f"{a.copies} copies of each, tilted out of the horizontal plane by angles drawn "
-            f"uniformly over a {a.max_tilt:g} degree cap about random horizontal axes "
+            f"{a.copies} copies of each, tilted out of the horizontal plane in orientations "
+            f"drawn uniformly over the {a.max_tilt:g} degree cap (cos(tilt) uniform) about "
+            f"random horizontal axes "
             f"(scripts/make_tilted_pool.py --max-tilt {a.max_tilt:g} --copies {a.copies} "
             f"--seed {a.seed}), so the policy meets vertical leader motion in every "
             f"direction (the unseen 3D lemniscate has 2.4 m of it).")

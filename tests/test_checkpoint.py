@@ -83,10 +83,11 @@ def test_exact_resume_ppo(tiny, tmp_path):
 
 
 def test_exact_resume_with_the_link_estimator(tiny, tmp_path):
-    """The shipped GAT's options (``estimate`` + auxiliary loss): after a resume the
-    privileged targets are measured from the saved state (no step output at hand), and the
-    run still equals the uninterrupted one."""
-    extra = {"fuse": "estimate", "aux_coef": 1.0}
+    """The shipped GAT's options (``estimate`` + auxiliary loss + the exploration cap):
+    after a resume the privileged targets are measured from the saved state (no step output
+    at hand) and the cap from the restored update count, and the run still equals the
+    uninterrupted one."""
+    extra = {"fuse": "estimate", "aux_coef": 1.0, "std_final": 0.05}
     full, part = tmp_path / "full", tmp_path / "part"
     train_ppo(_ppo_cfg(tiny, 96 * 3, **extra), full, progress=False)
     train_ppo(_ppo_cfg(tiny, 96 * 3, **extra), part, stop_after=96, progress=False)

@@ -214,5 +214,32 @@ def test_std_cap_is_what_the_rollout_samples_with():
     want = gaussian_log_prob(mean, torch.full((4,), math.log(cap)), buf["action"][0])
     assert torch.allclose(buf["logp"][0], want.reshape(n), atol=1e-5)
     assert tr.update_policy(buf)["std"] == pytest.approx(cap, rel=1e-5)
+
+
+def test_std_cap_keeps_the_ppo_ratio_at_one():
+    """With no learning (lr 0, one epoch, no normaliser) the update's log-probabilities must
+    equal the rollout's: any mismatch in the cap between the two (the raw log-std, or the
+    fraction of another iteration) shows up as a KL and clipped samples; the entropy bonus
+    is that of the capped std."""
+    from resform.learning.config import PPOConfig
+    from resform.learning.ppo import build_trainer, gaussian_entropy
+
+    cfg = PPOConfig(scenario="circle", total_steps=20_000, n_envs=2, horizon=8, batch_size=32,
+                    epochs=1, lr=0.0, lr_schedule="constant", std_final=0.05,
+                    normalize=False)
+    tr = build_trainer(cfg)
+    tr.update = tr.n_updates // 2
+    cap = (1 / 3) + (0.05 - 1 / 3) * tr.steps_done / cfg.total_steps
+    stats = tr.update_policy(tr.collect())
+    assert abs(stats["approx_kl"]) < 1e-7 and stats["clip_frac"] == 0.0
+    want = float(gaussian_entropy(torch.full((4,), math.log(cap))))
+    assert stats["entropy"] == pytest.approx(want, rel=1e-6)
+
+
+@pytest.mark.parametrize("bad", [-0.1, 0.5, float("nan"), float("inf")])
+def test_std_final_is_checked(bad):
+    from resform.learning.config import PPOConfig
+    from resform.learning.ppo import build_trainer
+
     with pytest.raises(ValueError, match="std_final"):
-        build_trainer(PPOConfig(total_steps=20_000, n_envs=2, horizon=8, std_final=0.5))
+        build_trainer(PPOConfig(total_steps=20_000, n_envs=2, horizon=8, std_final=bad))

@@ -134,8 +134,10 @@ def test_tilted_pool_file_is_what_its_script_writes(tmp_path):
     s = load_scenario("train-tilt30")
     tilted = [t for t in s.trajectories if t.params.get("tilt", 0.0)]
     assert len(s.trajectories) == 25 and len(tilted) == 20
-    for t in tilted:
-        assert 0.0 < t.params["tilt"] <= 30.0
-        # the rotation keeps the vertical axis within the cap
-        assert tilt_matrix(t.params["tilt"], t.params["tilt_axis"])[2][2] >= math.cos(
-            math.radians(30.0)) - 1e-9
+    assert all(0.0 < t.params["tilt"] <= 30.0 for t in tilted)
+    # the copies' planes point in many directions: their normals spread around the vertical
+    normals = [[row[2] for row in tilt_matrix(t.params["tilt"], t.params["tilt_axis"])]
+               for t in tilted]
+    mean_x = sum(n[0] for n in normals) / len(normals)
+    mean_y = sum(n[1] for n in normals) / len(normals)
+    assert math.hypot(mean_x, mean_y) < 0.5 * math.sin(math.radians(30.0))

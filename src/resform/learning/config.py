@@ -51,7 +51,8 @@ class PPOConfig:
     std_final: float = _f(0.0, "exploration schedule (ours): when > 0 the policy's std is "
                           "capped by a bound falling linearly from exp(init_log_std) at the "
                           "start to std_final at the end of training (the learned log-std "
-                          "moves freely below it); 0: ML-Agents' learned std alone")
+                          "moves freely below it; in practice the cap binds throughout, "
+                          "which makes the entropy bonus inert); 0: ML-Agents' learned std")
     mode_grad: str = _f("sum", "gradient of a minibatch: sum (the usual loss) | project "
                         "(the jammed decisions' part projected off the linked part where "
                         "they conflict, one-way PCGrad; ours)")

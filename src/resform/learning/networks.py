@@ -244,7 +244,9 @@ class EncodedMLP(nn.Module):
 
 
 class Actor(nn.Module):
-    """Gaussian policy with tanh-bounded mean and state-independent log-std."""
+    """Gaussian policy with tanh-bounded mean and state-independent log-std (the std PPO
+    explores with is ``resform.learning.ppo.capped_log_std`` of it when the config sets
+    ``std_final``)."""
 
     def __init__(self, encoder: str, n_max: int, hidden: int = 256,
                  init_log_std: float = math.log(1.0 / 3.0), normalize: bool = False,
@@ -259,11 +261,6 @@ class Actor(nn.Module):
                 mask: torch.Tensor) -> torch.Tensor:
         """The deterministic (mean) action ``[..., 4]`` in [-1, 1]."""
         return torch.tanh(self.net(self_obs, nbr, mask))
-
-    def distribution(self, self_obs: torch.Tensor, nbr: torch.Tensor,
-                     mask: torch.Tensor) -> torch.distributions.Normal:
-        mean = self(self_obs, nbr, mask)
-        return torch.distributions.Normal(mean, self.log_std.exp().expand_as(mean))
 
 
 class Critic(nn.Module):

@@ -496,7 +496,7 @@ def build_trainer(cfg: PPOConfig) -> Trainer:
                          "estimate fuse")
     if cfg.aux_data not in ("all", "jammed"):
         raise ValueError(f"aux_data must be 'all' or 'jammed', not {cfg.aux_data!r}")
-    if cfg.std_final < 0 or (cfg.std_final > 0 and cfg.std_final > math.exp(cfg.init_log_std)):
+    if not (cfg.std_final == 0.0 or 0.0 < cfg.std_final <= math.exp(cfg.init_log_std)):
         raise ValueError(f"std_final must be 0 (off) or in (0, exp(init_log_std)], "
                          f"not {cfg.std_final}")
     if cfg.aux_coef > 0 and cfg.mode_grad != "sum":
