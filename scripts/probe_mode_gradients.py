@@ -6,32 +6,47 @@ the advantages' standard deviation, and the norm and cosine of the policy-gradie
 of the PPO loss on the actor's trunk (``-(logp * adv).sum() / N`` over each mode's samples,
 advantages normalised over the whole buffer as in training).
 
-    .venv/bin/python scripts/probe_mode_gradients.py --encoder gat \
+    .venv/bin/python scripts/probe_mode_gradients.py \
         --checkpoint runs/shipped/runs/gat_seed0/checkpoints/step_001499136 [--rollouts 3]
+
+The network and training options come from the run's ``config.json`` (two levels above a
+checkpoint directory, one above ``final``); ``--encoder`` is the fallback when there is
+none. The policy's std is the one it explored with at that step (``std_final``).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
 import torch
 
 from resform.learning.checkpoint import load_policy_file
-from resform.learning.config import PPOConfig
+from resform.learning.config import PPOConfig, config_from_dict
 from resform.learning.ppo import build_trainer, compute_gae, gaussian_log_prob
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--encoder", required=True, help="the checkpoint's encoder (gat, mlp, ...)")
+    ap.add_argument("--encoder", default="gat",
+                    help="the checkpoint's encoder when its run has no config.json")
     ap.add_argument("--checkpoint", required=True, help="directory with policy.safetensors")
     ap.add_argument("--rollouts", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    tr = build_trainer(PPOConfig(encoder=args.encoder, seed=args.seed))
-    tensors, _ = load_policy_file(Path(args.checkpoint) / "policy.safetensors")
+    ckpt = Path(args.checkpoint)
+    found = [p / "config.json" for p in (ckpt.parent, ckpt.parent.parent)
+             if (p / "config.json").is_file()]
+    if found:
+        cfg = config_from_dict(PPOConfig, json.loads(found[0].read_text()))
+        cfg = config_from_dict(PPOConfig, {**cfg.__dict__, "seed": args.seed})
+    else:
+        cfg = PPOConfig(encoder=args.encoder, seed=args.seed)
+    tr = build_trainer(cfg)
+    tensors, meta = load_policy_file(ckpt / "policy.safetensors")
+    tr.update = int(meta.get("steps", 0)) // tr.update_size  # the std schedule's position
     tr.actor.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("actor.")})
     tr.critic.load_state_dict({k[7:]: v for k, v in tensors.items() if k.startswith("critic.")})
     trunk = list(tr.actor.net.trunk.parameters())
@@ -47,7 +62,7 @@ def main() -> int:
         grads = []
         for sel in (jammed, ~jammed):
             mean = tr.actor(flat["self_obs"][sel], flat["nbr_obs"][sel], flat["nbr_mask"][sel])
-            logp = gaussian_log_prob(mean, tr.actor.log_std, flat["action"][sel])
+            logp = gaussian_log_prob(mean, tr.exploration_log_std(), flat["action"][sel])
             loss = -(logp * adv[sel]).sum() / adv.numel()
             g = torch.autograd.grad(loss, trunk)
             grads.append(torch.cat([x.reshape(-1) for x in g]))

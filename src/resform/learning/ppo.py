@@ -261,7 +261,7 @@ class Trainer:
     def steps_done(self) -> int:
         return self.update * self.update_size
 
-    def _log_std(self) -> torch.Tensor:
+    def exploration_log_std(self) -> torch.Tensor:
         """The policy's log-std now: the learned one under the ``std_final`` cap. Constant
         within an iteration (``steps_done`` moves after the update), so the rollout's and
         the update's log-probabilities use the same value."""
@@ -322,7 +322,7 @@ class Trainer:
             buf["aux_self"] = torch.zeros_like(buf["self_obs"])
             buf["aux_nbr"] = torch.zeros_like(buf["nbr_obs"])
             buf["aux_mask"] = torch.zeros_like(buf["nbr_mask"])
-        log_std = self._log_std()
+        log_std = self.exploration_log_std()
         std = log_std.exp()
         value = self._values(self.out.obs)
         dp = cfg.decision_period
@@ -402,7 +402,7 @@ class Trainer:
                 idx = perm[s:s + cfg.batch_size]
                 so, nb, mk = flat["self_obs"][idx], flat["nbr_obs"][idx], flat["nbr_mask"][idx]
                 mean = self.actor(so, nb, mk)
-                log_std = self._log_std()
+                log_std = self.exploration_log_std()
                 logp = gaussian_log_prob(mean, log_std, flat["action"][idx])
                 ent = gaussian_entropy(log_std).expand(idx.shape[0])
                 val = self.critic(so, nb, mk)
@@ -441,7 +441,7 @@ class Trainer:
                for k, v in stats.items()}
         out["loss_aux"] = sum(aux_losses) / len(aux_losses) if aux_losses else float("nan")
         out.update(lr=lr, clip_eps=clip, beta=beta,
-                   std=float(self._log_std().detach().exp().mean()))
+                   std=float(self.exploration_log_std().detach().exp().mean()))
         return out
 
     # -- persistence -----------------------------------------------------------------
