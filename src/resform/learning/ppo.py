@@ -181,8 +181,7 @@ def capped_log_std(log_std: torch.Tensor, init_log_std: float, std_final: float,
     the learned parameter gets no gradient (it is the cap that acts)."""
     if std_final <= 0.0:
         return log_std
-    s0 = math.exp(init_log_std)
-    cap = s0 + (std_final - s0) * min(max(fraction, 0.0), 1.0)
+    cap = linear_decay(math.exp(init_log_std), std_final, fraction, "linear")
     return torch.clamp(log_std, max=math.log(cap))
 
 
