@@ -1,7 +1,8 @@
 """Probe how jammed and linked decisions pull on a PPO checkpoint (docs/design.md).
 
 For a few fresh rollouts of the checkpoint's policy on the training scenario it prints,
-split by decision mode (jammed = the follower's leader link was cut during the decision):
+split by decision mode (jammed = the link flag of the observation the decision was taken on
+is down, the one definition of resform.learning.ppo):
 the advantages' standard deviation, and the norm and cosine of the policy-gradient term
 of the PPO loss on the actor's trunk (``-(logp * adv).sum() / N`` over each mode's samples,
 advantages normalised over the whole buffer as in training).
@@ -17,15 +18,16 @@ none. The policy's std is the one it explored with at that step (``std_final``).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import torch
 
 from resform.learning.checkpoint import load_policy_file
-from resform.learning.config import PPOConfig, config_from_dict
+from resform.learning.config import PPOConfig
+from resform.learning.networks import LINK_FLAG
 from resform.learning.ppo import build_trainer, compute_gae, gaussian_log_prob
+from resform.learning.runs import load_run_config
 
 
 def main() -> int:
@@ -37,11 +39,9 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     ckpt = Path(args.checkpoint)
-    found = [p / "config.json" for p in (ckpt.parent, ckpt.parent.parent)
-             if (p / "config.json").is_file()]
+    found = [p for p in (ckpt.parent, ckpt.parent.parent) if (p / "config.json").is_file()]
     if found:
-        cfg = config_from_dict(PPOConfig, json.loads(found[0].read_text()))
-        cfg = config_from_dict(PPOConfig, {**cfg.__dict__, "seed": args.seed})
+        cfg = load_run_config(found[0]).replace(seed=args.seed)
     else:
         cfg = PPOConfig(encoder=args.encoder, seed=args.seed)
     tr = build_trainer(cfg)
@@ -52,11 +52,11 @@ def main() -> int:
     trunk = list(tr.actor.net.trunk.parameters())
     for _ in range(args.rollouts):
         buf = tr.collect()
-        adv, _ = compute_gae(buf["reward"], buf["value"], buf["next_value"], buf["terminal"],
-                             buf["cut"], tr.cfg.gamma, tr.cfg.gae_lambda)
+        adv, _ = compute_gae(buf["reward"], buf["value"], buf["next_value"], buf["cut"],
+                             tr.cfg.gamma, tr.cfg.gae_lambda)
         flat = {k: v.reshape(-1, *v.shape[2:]) for k, v in buf.items()}
         adv = adv.reshape(-1)
-        jammed = flat["attacked"]
+        jammed = flat["self_obs"][:, LINK_FLAG] == 0
         std_j, std_l = float(adv[jammed].std()), float(adv[~jammed].std())
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         grads = []

@@ -23,6 +23,7 @@ from resform.learning.config import PPOConfig, SACConfig
 from resform.learning.policies import load_actor
 from resform.learning.ppo import train_ppo
 from resform.learning.sac import train_sac
+from resform.learning.train import resume_run
 
 TINY = """
 name = "tiny"
@@ -73,7 +74,7 @@ def test_exact_resume_ppo(tiny, tmp_path):
     train_ppo(_ppo_cfg(tiny, 96 * 4), full, progress=False)
     train_ppo(_ppo_cfg(tiny, 96 * 4), part, stop_after=96 * 2, progress=False)
     assert not (part / "final").exists()
-    train_ppo(_ppo_cfg(tiny, 0), part, resume=True, progress=False)
+    resume_run(part, progress=False)
     a, b = _weights(full), _weights(part)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     # the log of the resumed run has no duplicated rows
@@ -91,7 +92,7 @@ def test_exact_resume_with_the_link_estimator(tiny, tmp_path):
     full, part = tmp_path / "full", tmp_path / "part"
     train_ppo(_ppo_cfg(tiny, 96 * 3, **extra), full, progress=False)
     train_ppo(_ppo_cfg(tiny, 96 * 3, **extra), part, stop_after=96, progress=False)
-    train_ppo(_ppo_cfg(tiny, 0, **extra), part, resume=True, progress=False)
+    resume_run(part, progress=False)
     a, b = _weights(full), _weights(part)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
@@ -102,7 +103,7 @@ def test_exact_resume_sac(tiny, tmp_path):
     train_sac(SACConfig(total_steps=6 * 10, **cfg), tmp_path / "full", progress=False)
     train_sac(SACConfig(total_steps=6 * 10, **cfg), tmp_path / "part", stop_after=30,
               progress=False)
-    train_sac(SACConfig(total_steps=0, **cfg), tmp_path / "part", resume=True, progress=False)
+    resume_run(tmp_path / "part", progress=False)
     a, b = _weights(tmp_path / "full"), _weights(tmp_path / "part")
     assert all(torch.equal(a[k], b[k]) for k in a)
 
@@ -139,7 +140,7 @@ def test_truncated_and_foreign_files_rejected(tiny, tmp_path):
     newest = ckpts[-1] / "resume.safetensors"
     newest.write_bytes(newest.read_bytes()[:100])
     before = {p.name for p in ckpts}
-    train_ppo(_ppo_cfg(tiny, 0), run, resume=True, progress=False)
+    resume_run(run, progress=False)
     assert before <= {p.name for p in list_checkpoints(run / "checkpoints")}
 
 
@@ -163,4 +164,4 @@ def test_sigkill_leaves_no_corrupt_checkpoint(tiny, tmp_path):
     assert len(ckpts) >= 3
     for ck in ckpts:  # every complete-looking checkpoint loads
         load_policy_file(ck / "policy.safetensors")
-    train_ppo(_ppo_cfg(tiny, 0), run, resume=True, stop_after=0, progress=False)
+    resume_run(run, stop_after=0, progress=False)

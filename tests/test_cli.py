@@ -47,7 +47,9 @@ def test_train_and_resume_via_cli(tmp_path):
     assert main(["train", "--algo", "ppo", "--encoder", "mlp", "--steps", "192", "--seed", "2",
                  "--scenario", str(scen), "--out", str(run), "--stop-after", "96", *common]) == 0
     cfg = json.loads((run / "config.json").read_text())
-    assert cfg["encoder"] == "mlp" and cfg["seed"] == 2 and cfg["n_envs"] == 2
+    # mlp is the old name of the flatten encoder; the trainer is recorded for --resume
+    assert cfg["encoder"] == "flatten" and cfg["seed"] == 2 and cfg["n_envs"] == 2
+    assert cfg["algo"] == "ppo"
     assert not (run / "final").exists()
     assert main(["train", "--resume", str(run), "--quiet"]) == 0
     assert (run / "final" / "policy.safetensors").is_file()

@@ -156,65 +156,6 @@ def test_running_norm_matches_batch_statistics():
     assert norm.count.item() == mask.sum().item()
 
 
-def test_running_norm_vector_groups_pool_their_columns():
-    """With ``groups``, a vector's axes share the statistics of their stacked columns (an
-    axis with almost no spread is scaled like the others); other columns stay per-column."""
-    from resform.learning.networks import RunningNorm
-
-    norm = RunningNorm(4, groups=((0, 3),))
-    g = torch.Generator().manual_seed(1)
-    scale, shift = torch.tensor([1.0, 2.0, 0.01, 3.0]), torch.tensor([1.0, 0.0, -1.0, 2.0])
-    chunks = [torch.randn(40 + 10 * k, 4, generator=g) * scale + shift for k in range(3)]
-    for c in chunks:
-        norm.update(c)
-    allx = torch.cat(chunks)
-    stacked = allx[:, :3].reshape(-1)
-    assert torch.allclose(norm.mean[:3], stacked.mean().expand(3), atol=1e-5)
-    assert torch.allclose(norm.var[:3], stacked.var(unbiased=False).expand(3), atol=1e-4)
-    assert torch.allclose(norm.mean[3], allx[:, 3].mean(), atol=1e-5)
-    assert torch.allclose(norm.var[3], allx[:, 3].var(unbiased=False), atol=1e-4)
-
-
-def test_per_group_init_bounds():
-    from torch import nn
-
-    from resform.learning.networks import per_group_init
-
-    torch.manual_seed(0)
-    layer = nn.Linear(74, 256)
-    per_group_init(layer, 10)
-    w = layer.weight.detach()
-    assert w[:, :10].abs().max() <= 1 / 10**0.5 and w[:, :10].abs().max() > 0.9 / 10**0.5
-    assert w[:, 10:].abs().max() <= 1 / 64**0.5 and w[:, 10:].abs().max() > 0.9 / 64**0.5
-
-
-def test_fill_fusion_only_touches_jammed_rows():
-    """``fuse = "fill"``: with the link up the actor is the concat actor with the same
-    weights; on a jammed row the blanked link fields are the readout of the encoder."""
-    from resform.learning.networks import Actor
-
-    torch.manual_seed(0)
-    fill = Actor("gat", 6, normalize=False, fuse="fill")
-    concat = Actor("gat", 6, normalize=False, fuse="concat")
-    concat.load_state_dict({k: v for k, v in fill.state_dict().items() if "fill" not in k})
-    so = torch.randn(6, 10)
-    so[:, 9] = torch.tensor([1.0, 0.0, 1.0, 0.0, 1.0, 0.0])
-    jammed = so[:, 9] == 0
-    so[jammed, 3:9] = 0.0
-    nb = torch.randn(6, 6, 6)
-    mask = torch.rand(6, 6) < 0.6
-    mask[~jammed] = False  # dual mode
-    mask[3, :2] = True
-    with torch.no_grad():
-        assert torch.equal(fill(so, nb, mask)[~jammed], concat(so, nb, mask)[~jammed])
-        # jammed: concat on o1 with the link fields set to F s' gives the same action
-        enc = fill.net.encoder(so, nb, mask)
-        so_filled = so.clone()
-        so_filled[:, 3:9] = fill.net.fill(enc)
-        want = torch.tanh(concat.net.trunk(torch.cat([so_filled, enc], -1)))
-        torch.testing.assert_close(fill(so, nb, mask)[jammed], want[jammed])
-
-
 def test_link_estimate_loss_by_hand():
     """The auxiliary loss: the readout's squared error on the 6 link fields against the
     true ones, averaged over the samples that have a neighbour; the encoder sees o1 blanked
@@ -222,10 +163,10 @@ def test_link_estimate_loss_by_hand():
     from resform.learning.networks import EncodedMLP
 
     torch.manual_seed(0)
-    net = EncodedMLP("gat", 3, 4, normalize=False, fuse="fill")
+    net = EncodedMLP("gat", 3, 4, normalize=False, fuse="estimate")
     with torch.no_grad():
-        net.fill.weight.zero_()
-        net.fill.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0, 0.0, 2.0]))
+        net.link_readout.weight.zero_()
+        net.link_readout.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0, 0.0, 2.0]))
     true_self = torch.zeros(3, 10)
     true_self[:, 3:9] = torch.tensor([[1.0, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0],
                                       [5.0, 5, 5, 5, 5, 5]])
@@ -238,19 +179,19 @@ def test_link_estimate_loss_by_hand():
     assert float(loss) == pytest.approx((4.0 + 5.0) / 2)
     # the encoder's query is o1 blanked: the link fields and the flag do not matter
     with torch.no_grad():
-        torch.nn.init.normal_(net.fill.weight)
+        torch.nn.init.normal_(net.link_readout.weight)
     seen = []
-    hook = net.encoder.register_forward_hook(lambda m, args, out: seen.append(args[0]))
+    hook = net.encoder.w_q.register_forward_hook(lambda m, args, out: seen.append(args[0]))
     net.link_estimate_loss(true_self, nbr, mask)
     hook.remove()
     assert torch.equal(seen[0][:, 3:], torch.zeros(3, 7))
     # the concat actor has no readout to train
-    with pytest.raises(ValueError, match="fill"):
+    with pytest.raises(ValueError, match="estimate"):
         EncodedMLP("gat", 3, 4, normalize=False).link_estimate_loss(true_self, nbr, mask)
 
 
-@pytest.mark.parametrize("fuse", ["fill", "fill-linear"])
-def test_link_estimator_learns_the_slot_error_from_neighbours(fuse):
+@pytest.mark.parametrize("encoder", ["gat", "entity"])
+def test_link_estimator_learns_the_slot_error_from_neighbours(encoder):
     """Trained on the auxiliary loss alone, the GAT's readout recovers a follower's slot
     error and the leader's velocity from neighbours that hold their slots (then each
     neighbour row is exactly the slot error, docs/observation.md) far better than the best
@@ -269,12 +210,12 @@ def test_link_estimator_learns_the_slot_error_from_neighbours(fuse):
     truth = link_truth(params, st._replace(pos=slots, vel=vel))
     so, nb, mk = truth.self_obs[:, 0], truth.nbr_obs[:, 0], truth.nbr_mask[:, 0]
     assert bool(mk.any(-1).all())
-    net = EncodedMLP("gat", mk.shape[-1], 4, normalize=False, fuse=fuse)
+    net = EncodedMLP(encoder, mk.shape[-1], 4, normalize=False, fuse="estimate")
     with torch.no_grad():
-        net.fill.weight.zero_()
-        net.fill.bias.copy_(so[:, 3:9].mean(0))  # the best constant readout
+        net.link_readout.weight.zero_()
+        net.link_readout.bias.copy_(so[:, 3:9].mean(0))  # the best constant readout
     before = float(net.link_estimate_loss(so, nb, mk).detach())
-    opt = torch.optim.Adam(list(net.encoder.parameters()) + list(net.fill.parameters()), 1e-2)
+    opt = torch.optim.Adam([*net.encoder.parameters(), *net.link_readout.parameters()], 1e-2)
     for _ in range(300):
         opt.zero_grad()
         net.link_estimate_loss(so, nb, mk).backward()
@@ -283,13 +224,14 @@ def test_link_estimator_learns_the_slot_error_from_neighbours(fuse):
     assert after < 0.1 * before, (before, after)
 
 
-def test_fill_linear_reads_the_aggregate_before_the_sigmoid():
-    """``fill-linear``: the readout takes ``sum_j alpha_ji W_v s_j`` (linear in the rows:
-    one neighbour gives ``W_v s_j`` exactly), the trunk still gets ``sigmoid - 1/2``."""
+def test_link_readout_reads_the_aggregate_before_the_sigmoid():
+    """``estimate``: the GAT's link readout takes ``sum_j alpha_ji W_v s_j`` (linear in the
+    rows: one neighbour gives ``W_v s_j`` exactly); the encoder's output is still
+    ``sigmoid - 1/2``."""
     from resform.learning.networks import EncodedMLP
 
     torch.manual_seed(0)
-    net = EncodedMLP("gat", 3, 4, normalize=False, fuse="fill-linear")
+    net = EncodedMLP("gat", 3, 4, normalize=False, fuse="estimate")
     so, nb = torch.randn(2, 10), torch.randn(2, 3, 6)
     mask = torch.tensor([[True, False, False], [False, False, False]])
     out, agg = net._encode(so, nb, mask)
@@ -315,9 +257,23 @@ def test_estimate_fusion_acts_on_the_estimate_as_if_linked():
     mask = torch.tensor([[False] * 3, [True, True, False], [False] * 3])
     with torch.no_grad():
         out = act(so, nb, mask)
-        est = act.net.fill(act.net.encoder.forward_with_aggregate(so, nb, mask)[1])
+        est = act.net.link_readout(act.net.encoder.forward_with_aggregate(so, nb, mask)[1])
         as_linked = so.clone()
         as_linked[1, 3:9] = est[1]
         as_linked[1, 9] = 1.0
         want = torch.tanh(act.net.trunk(as_linked))
     torch.testing.assert_close(out, want)
+
+
+def test_weights_saved_with_the_old_readout_name_load():
+    """The shipped GAT's weights name the link readout ``fill``: they load into
+    ``link_readout`` unchanged."""
+    from resform.learning.networks import Actor
+
+    torch.manual_seed(0)
+    act = Actor("gat", 3, normalize=False, fuse="estimate")
+    old = {k.replace("link_readout.", "fill."): v.clone() for k, v in act.state_dict().items()}
+    assert any(k.startswith("net.fill.") for k in old)
+    other = Actor("gat", 3, normalize=False, fuse="estimate")
+    other.load_state_dict(old)
+    assert all(torch.equal(v, act.state_dict()[k]) for k, v in other.state_dict().items())

@@ -7,35 +7,28 @@ import math
 import pytest
 import torch
 
-from resform.learning.ppo import checkpoint_updates, compute_gae, linear_decay, ppo_loss
+from resform.learning.ppo import compute_gae, linear_decay, ppo_loss
+from resform.learning.runs import checkpoint_updates
 
 G, L = 0.5, 0.5  # gamma, lambda chosen so the arithmetic is exact
 R = torch.tensor([[1.0], [2.0], [3.0]])
 V = torch.tensor([[0.5], [1.0], [1.5]])
 NV = torch.tensor([[1.0], [1.5], [2.0]])
-F = torch.zeros(3, 1, dtype=torch.bool)
 
 
 def test_gae_time_limit_bootstraps_with_next_value():
     cuts = torch.tensor([[False], [False], [True]])
-    adv, ret = compute_gae(R, V, NV, F, cuts, G, L)
+    adv, ret = compute_gae(R, V, NV, cuts, G, L)
     # d2 = 3 + .5*2 - 1.5 = 2.5; d1 = 2 + .5*1.5 - 1 = 1.75; d0 = 1 + .5*1 - .5 = 1
     # A2 = 2.5; A1 = 1.75 + .25*2.5 = 2.375; A0 = 1 + .25*2.375 = 1.59375
     assert adv[:, 0].tolist() == [1.59375, 2.375, 2.5]
     assert ret[:, 0].tolist() == [2.09375, 3.375, 4.0]
 
 
-def test_gae_terminal_bootstraps_with_zero():
-    term = torch.tensor([[False], [False], [True]])
-    adv, _ = compute_gae(R, V, NV, term, term, G, L)
-    # d2 = 3 - 1.5 = 1.5; A1 = 1.75 + .25*1.5 = 2.125; A0 = 1 + .25*2.125 = 1.53125
-    assert adv[:, 0].tolist() == [1.53125, 2.125, 1.5]
-
-
 def test_gae_cut_mid_rollout_stops_the_trace():
     nv = torch.tensor([[1.0], [1.2], [2.0]])  # V(final obs of episode 1) = 1.2
     cuts = torch.tensor([[False], [True], [False]])
-    adv, _ = compute_gae(R, V, nv, F, cuts, G, L)
+    adv, _ = compute_gae(R, V, nv, cuts, G, L)
     # A2 = 2.5 (rollout end, bootstrapped); A1 = 2 + .5*1.2 - 1 = 1.6 (no carry from A2)
     assert adv[:, 0].tolist() == pytest.approx([1.4, 1.6, 2.5])
 
@@ -65,120 +58,29 @@ def test_schedules_and_checkpoint_spacing():
     assert checkpoint_updates(3, 10) == {1, 2, 3}
 
 
-def test_attack_curriculum_scales_the_target_draw():
-    """``attack_ramp``: no attacked episode at the start, the scenario's rate once the ramp
-    is over; the random draws (spawns) do not depend on the scale."""
-    from resform.learning.config import PPOConfig
-    from resform.learning.ppo import build_trainer
-    from resform.simulation.core import SimParams, reset
-    from resform.simulation.scenario import load_scenario
-
-    params = SimParams.from_scenario(load_scenario("train"))
-    off = reset(params, 64, torch.Generator().manual_seed(1), attack_scale=0.0)
-    full = reset(params, 64, torch.Generator().manual_seed(1))
-    half = reset(params, 64, torch.Generator().manual_seed(1), attack_scale=0.5)
-    assert not off.state.attacker_targets.any() and full.state.attacker_targets.any()
-    assert torch.equal(off.state.pos, full.state.pos)
-    assert (half.state.attacker_targets <= full.state.attacker_targets).all()
-    tr = build_trainer(PPOConfig(total_steps=200_000, attack_ramp=0.5, n_envs=2, horizon=8))
-    assert tr.attack_scale() == 0.0
-    tr.update = tr.n_updates // 4
-    assert tr.attack_scale() == pytest.approx(0.5, abs=0.05)
-    tr.update = tr.n_updates
-    assert tr.attack_scale() == 1.0
-    assert build_trainer(PPOConfig(total_steps=200_000, n_envs=2, horizon=8)).attack_scale() == 1.0
-    step = build_trainer(PPOConfig(total_steps=200_000, attack_start=0.5, n_envs=2, horizon=8))
-    step.update = step.n_updates // 2 - 1
-    assert step.attack_scale() == 0.0
-    step.update = step.n_updates // 2 + 1
-    assert step.attack_scale() == 1.0
-
-
-def test_per_mode_advantage_normalisation():
-    from resform.learning.ppo import normalize_advantages
-
-    adv = torch.tensor([1.0, 3.0, 10.0, 30.0, 2.0])
-    att = torch.tensor([False, False, True, True, False])
-    out = normalize_advantages(adv, att, "per-mode")
-    for sel in (att, ~att):
-        assert out[sel].mean().abs() < 1e-6 and out[sel].std() == pytest.approx(1.0, abs=1e-5)
-    # ranks within a mode are kept; the batch mode is the plain normalisation
-    assert out[2] < out[3] and out[0] < out[4] < out[1]
-    b = normalize_advantages(adv, att, "batch")
-    assert torch.allclose(b, (adv - adv.mean()) / (adv.std() + 1e-8))
-    one = normalize_advantages(torch.tensor([5.0, 1.0, 2.0]), torch.tensor([True, False, False]),
-                               "per-mode")
-    assert one[0] == 0.0 and torch.isfinite(one).all()
-    with pytest.raises(ValueError):
-        normalize_advantages(adv, att, "bogus")
-
-
-def test_encoder_lr_scale_groups():
-    from resform.learning.config import PPOConfig
-    from resform.learning.ppo import build_trainer
-
-    one = build_trainer(PPOConfig(total_steps=20_000, n_envs=2, horizon=8))
-    assert len(one.opt.param_groups) == 1
-    tr = build_trainer(PPOConfig(total_steps=20_000, n_envs=2, horizon=8, encoder_lr_scale=0.1))
-    rest, enc = tr.opt.param_groups
-    enc_ids = {id(p) for p in (*tr.actor.net.encoder.parameters(),
-                               *tr.critic.net.encoder.parameters())}
-    assert {id(p) for p in enc["params"]} == enc_ids and enc_ids
-    assert not enc_ids & {id(p) for p in rest["params"]}
-    assert sum(len(g["params"]) for g in tr.opt.param_groups) == len(one.opt.param_groups[0]
-                                                                      ["params"])
-    tr.update_policy(tr.collect())
-    assert enc["lr"] == pytest.approx(0.1 * rest["lr"])
-
-
-def test_projected_grads_remove_the_conflicting_part():
-    from resform.learning.ppo import set_projected_grads
-
-    w = torch.nn.Parameter(torch.zeros(2))
-    # linked part wants +x; jammed part wants -x and +y: its -x component is removed
-    lin = -(w * torch.tensor([1.0, 0.0])).sum()
-    jam = -(w * torch.tensor([-1.0, 1.0])).sum()
-    set_projected_grads([w], [lin, jam])
-    assert torch.allclose(w.grad, torch.tensor([-1.0, -1.0]))
-    # no conflict: the plain sum
-    w.grad = None
-    set_projected_grads([w], [-(w * torch.tensor([1.0, 0.0])).sum(),
-                              -(w * torch.tensor([1.0, 1.0])).sum()])
-    assert torch.allclose(w.grad, torch.tensor([-2.0, -1.0]))
-    # an empty part (NaN mean) counts as zero
-    w.grad = None
-    set_projected_grads([w], [-(w * torch.tensor([1.0, 0.0])).sum(), torch.tensor(float("nan"))])
-    assert torch.allclose(w.grad, torch.tensor([-1.0, 0.0]))
-
-
-@pytest.mark.parametrize("aux_data", ["all", "jammed"])
-def test_auxiliary_link_loss_trains_the_readout(aux_data):
+def test_auxiliary_link_loss_trains_the_readout():
     """One update with ``aux_coef``: the rollout carries the privileged targets, the loss is
-    logged (the circle jams F2 from the start, so ``jammed`` has samples too) and the fill
-    readout moves."""
+    logged and the link readout moves."""
     from resform.learning.config import PPOConfig
     from resform.learning.ppo import build_trainer
 
     cfg = PPOConfig(scenario="circle", total_steps=20_000, n_envs=4, horizon=8, batch_size=64,
-                    fuse="fill", aux_coef=1.0, aux_data=aux_data)
+                    fuse="estimate", aux_coef=1.0)
     tr = build_trainer(cfg)
     buf = tr.collect()
     assert {"aux_self", "aux_nbr", "aux_mask"} <= buf.keys()
-    before = tr.actor.net.fill.weight.detach().clone()
+    before = tr.actor.net.link_readout.weight.detach().clone()
     stats = tr.update_policy(buf)
     assert math.isfinite(stats["loss_aux"]) and stats["loss_aux"] > 0
-    assert not torch.equal(before, tr.actor.net.fill.weight.detach())
+    assert not torch.equal(before, tr.actor.net.link_readout.weight.detach())
 
 
 def test_auxiliary_loss_config_is_checked():
     from resform.learning.config import PPOConfig
     from resform.learning.ppo import build_trainer
 
-    with pytest.raises(ValueError, match="fill"):
+    with pytest.raises(ValueError, match="aux_coef.*estimate"):
         build_trainer(PPOConfig(total_steps=20_000, n_envs=2, horizon=8, aux_coef=1.0))
-    with pytest.raises(ValueError, match="aux_data"):
-        build_trainer(PPOConfig(total_steps=20_000, n_envs=2, horizon=8, fuse="fill",
-                                aux_coef=1.0, aux_data="some"))
 
 
 def test_std_cap_schedule_by_hand():

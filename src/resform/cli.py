@@ -75,51 +75,39 @@ def _parse_set(pairs: list[str] | None) -> dict:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from resform.learning.config import (
-        PPOConfig,
-        SACConfig,
-        config_from_dict,
-        config_help,
-        config_to_dict,
-    )
+    from resform.learning.config import CONFIGS, config_from_dict, config_help
 
-    cls = PPOConfig if args.algo == "ppo" else SACConfig
+    cls = CONFIGS[args.algo]
     if args.help_config:
         for name, text in config_help(cls).items():
             print(f"  {name:18s} {text} (default: {getattr(cls(), name)!r})")
         return 0
-    if args.resume:
+    if args.resume:  # the run's config.json says which trainer and how
+        from resform.learning.train import resume_run
+
+        fixed = [f"--{k}" for k in ("set", "encoder", "seed", "scenario")
+                 if getattr(args, k) not in (None, [])]
+        if fixed:
+            print(f"resform train --resume: {', '.join(fixed)} would change the run's saved "
+                  "config (only --steps may)", file=sys.stderr)
+            return 2
+
         out = Path(args.resume)
-        saved = json.loads((out / "config.json").read_text())
-        cls = SACConfig if "tau" in saved else PPOConfig
-        cfg = config_from_dict(cls, {**saved, **({"total_steps": args.steps} if args.steps
-                                                 else {})})
+        tr = resume_run(out, total_steps=args.steps, stop_after=args.stop_after,
+                        progress=not args.quiet)
     else:
         if not args.out:
             print("resform train: --out DIR is required (or --resume DIR)", file=sys.stderr)
             return 2
         out = Path(args.out)
-        d = config_to_dict(cls())
-        d.update({k: v for k, v in (("encoder", args.encoder), ("seed", args.seed),
-                                     ("total_steps", args.steps), ("scenario", args.scenario))
-                  if v is not None})
+        d = {k: v for k, v in (("encoder", args.encoder), ("seed", args.seed),
+                               ("total_steps", args.steps), ("scenario", args.scenario))
+             if v is not None}
         d.update(_parse_set(args.set))
-        cfg = config_from_dict(cls, d)
-        from resform.learning.encoders import ENCODERS
+        cfg = config_from_dict(cls, d)  # every field checked before any work starts
+        from resform.learning.train import train
 
-        if cfg.encoder not in ENCODERS:
-            raise ValueError(f"--encoder must be one of {', '.join(ENCODERS)}, "
-                             f"got {cfg.encoder!r}")
-    if args.algo == "ppo" and cls is PPOConfig:
-        from resform.learning.ppo import train_ppo
-
-        tr = train_ppo(cfg, out, resume=bool(args.resume), stop_after=args.stop_after,
-                       progress=not args.quiet)
-    else:
-        from resform.learning.sac import train_sac
-
-        tr = train_sac(cfg, out, resume=bool(args.resume), stop_after=args.stop_after,
-                       progress=not args.quiet)
+        tr = train(cfg, out, stop_after=args.stop_after, progress=not args.quiet)
     print(f"trained {tr.steps_done} agent-steps -> {out} (config.json, train_log.csv, "
           f"checkpoints/, final/)")
     return 0
@@ -175,15 +163,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--episodes", type=int, default=10)
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--train", action="store_true",
-                   help="retrain GAT-PPO, MLP-PPO and SAC first (3 seeds each)")
+                   help="retrain GAT-PPO, flatten-PPO and SAC first (3 seeds each)")
     r.add_argument("--seeds", type=int, default=3, help="training seeds with --train")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=_cmd_reproduce)
 
     tr = sub.add_parser("train", help="train a follower policy (PPO or SAC)")
-    tr.add_argument("--algo", choices=("ppo", "sac"), default="ppo")
+    tr.add_argument("--algo", choices=("ppo", "sac"), default="ppo",
+                    help="the trainer of a new run (a resumed run keeps its own)")
     tr.add_argument("--encoder", help="neighbour encoder: gat (default for ppo), gat-sigmoid, "
-                    "gat-linear, entity, mlp (default for sac), mlp-pad64")
+                    "entity, flatten (default for sac; alias mlp)")
     tr.add_argument("--steps", type=int, help="agent-steps (default 3,000,000)")
     tr.add_argument("--seed", type=int)
     tr.add_argument("--scenario",

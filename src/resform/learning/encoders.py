@@ -54,12 +54,10 @@ class GATEncoder(nn.Module):
     """
 
     def __init__(self, self_dim: int, nbr_dim: int, dim: int = 64, heads: int = 1,
-                 negative_slope: float = 0.01, centered: bool = True,
-                 activation: bool = True) -> None:
+                 negative_slope: float = 0.01, centered: bool = True) -> None:
         super().__init__()
         self.dim, self.heads = dim, heads
         self.centered = centered
-        self.activation = activation
         self.w_q = nn.Linear(self_dim, heads * dim, bias=False)
         self.w_k = nn.Linear(nbr_dim, heads * dim, bias=False)
         self.w_v = nn.Linear(nbr_dim, heads * dim, bias=False)
@@ -96,7 +94,7 @@ class GATEncoder(nn.Module):
         ``sum_j alpha_ji W_v s_j`` before the activation, both
         ``[..., heads * dim]`` and zero for an empty neighbourhood. The aggregate is linear
         in the neighbour rows, so a linear readout of it can be an exact weighted mean of
-        per-neighbour estimates (the ``fill`` fusion's link estimate reads it)."""
+        per-neighbour estimates (the ``estimate`` fusion's link readout reads it)."""
         lead = self_obs.shape[:-1]
         M = nbr.shape[-2]
         alpha = self.attention(self_obs, nbr, mask)  # [..., H, M]
@@ -104,8 +102,6 @@ class GATEncoder(nn.Module):
         agg = (alpha.unsqueeze(-1) * v).sum(-2)  # [..., H, d]
         any_nbr = mask.any(dim=-1, keepdim=True).to(agg.dtype)  # [..., 1]
         agg = agg.reshape(*lead, self.heads * self.dim) * any_nbr
-        if not self.activation:  # ablation: the attention-weighted sum itself
-            return agg, agg
         out = torch.sigmoid(agg)
         if self.centered:  # sigma(x) - 1/2: a zero aggregate and an empty row both give 0
             out = out - 0.5
@@ -167,10 +163,9 @@ class FlattenEncoder(nn.Module):
     Shapes: nbr ``[..., M, D_nbr]``, mask ``[..., M]`` -> ``[..., M * (D_nbr + 1)]``.
     """
 
-    def __init__(self, nbr_dim: int, n_max: int, pad_to: int = 0) -> None:
+    def __init__(self, nbr_dim: int, n_max: int) -> None:
         super().__init__()
-        self._flat = n_max * (nbr_dim + 1)
-        self._out = max(self._flat, pad_to)
+        self._out = n_max * (nbr_dim + 1)
 
     @property
     def out_dim(self) -> int:
@@ -179,32 +174,23 @@ class FlattenEncoder(nn.Module):
     def forward(self, self_obs: torch.Tensor, nbr: torch.Tensor,
                 mask: torch.Tensor) -> torch.Tensor:
         m = mask.to(nbr.dtype).unsqueeze(-1)
-        flat = torch.cat([nbr * m, m], dim=-1).flatten(-2)
-        if self._out > self._flat:  # ablation: zero channels, as wide as the GAT's output
-            flat = torch.cat([flat, flat.new_zeros(*flat.shape[:-1], self._out - self._flat)], -1)
-        return flat
+        return torch.cat([nbr * m, m], dim=-1).flatten(-2)
 
 
-ENCODERS = ("gat", "gat-sigmoid", "gat-linear", "entity", "mlp", "mlp-pad64")
+#: Encoder names; ``mlp`` is the old name of ``flatten`` (the shipped attention-free
+#: weights record it).
+ENCODERS = ("gat", "gat-sigmoid", "entity", "flatten", "mlp")
 
 
-def make_encoder(kind: str, self_dim: int, nbr_dim: int, n_max: int,
-                 dim: int = 0) -> nn.Module:
-    """``gat`` | ``gat-sigmoid`` (the paper's plain sigmoid) | ``gat-linear`` (no output
-    activation, an ablation) | ``entity`` | ``mlp``. ``dim`` is the attention encoders'
-    width (0: their defaults, 64 for the GAT, 128 for the entity encoder); the flatten
-    encoders have no width to choose."""
-    gat_dim = dim or 64
+def make_encoder(kind: str, self_dim: int, nbr_dim: int, n_max: int) -> nn.Module:
+    """``gat`` | ``gat-sigmoid`` (the paper's plain sigmoid) | ``entity`` | ``flatten``
+    (alias ``mlp``)."""
     if kind == "gat":
-        return GATEncoder(self_dim, nbr_dim, dim=gat_dim)
+        return GATEncoder(self_dim, nbr_dim)
     if kind == "gat-sigmoid":
-        return GATEncoder(self_dim, nbr_dim, dim=gat_dim, centered=False)
-    if kind == "gat-linear":
-        return GATEncoder(self_dim, nbr_dim, dim=gat_dim, activation=False)
+        return GATEncoder(self_dim, nbr_dim, centered=False)
     if kind == "entity":
-        return EntityAttentionEncoder(self_dim, nbr_dim, dim=dim or 128)
-    if kind == "mlp":
+        return EntityAttentionEncoder(self_dim, nbr_dim)
+    if kind in ("flatten", "mlp"):
         return FlattenEncoder(nbr_dim, n_max)
-    if kind == "mlp-pad64":
-        return FlattenEncoder(nbr_dim, n_max, pad_to=64)
     raise ValueError(f"unknown encoder {kind!r} ({' | '.join(ENCODERS)})")

@@ -3,11 +3,11 @@
 The actor's output is ``tanh``-bounded (4 = velocity command xyz + yaw rate, normalised to
 [-1, 1]) and is the mean of a Gaussian with a state-independent log-std (ML-Agents
 style). The critic has the same trunk shape, its own encoder and one output. The
-attention-free baselines use the ``mlp`` (flatten) encoder.
+attention-free baselines use the ``flatten`` encoder (old name ``mlp``).
 
 ``fuse`` chooses how the encoder meets o1 (:class:`EncodedMLP`): the paper's concat, or
-(ours) the link estimator of docs/design.md, where the encoder estimates the jammed
-follower's blanked link fields and the trunk acts on them; the shipped GAT uses
+(ours) the link estimator of docs/design.md, where the encoder's link readout estimates the
+jammed follower's blanked link fields and the trunk acts on them; the shipped GAT uses
 ``fuse = "estimate"`` (trunk ``MLP(o1*)``).
 
 Shapes: self_obs ``[..., 10]``, nbr ``[..., M, 6]``, mask ``[..., M]`` bool;
@@ -37,50 +37,20 @@ def mlp(in_dim: int, hidden: int, out_dim: int, layers: int = 2) -> nn.Sequentia
     return nn.Sequential(*mods)
 
 
-@torch.no_grad()
-def per_group_init(layer: nn.Linear, split: int) -> None:
-    """Re-draw ``layer``'s weight columns ``[:split]`` and ``[split:]`` with PyTorch's
-    default bound ``1/sqrt(fan_in)`` computed per column group (bias with the first group).
-
-    Equivalent to ``Linear(o1) + Linear(s')``: the own-state weights keep the scale they
-    would have without the encoder, instead of shrinking as the encoder widens the input
-    (the zero-padded ``mlp-pad64`` ablation in ``docs/design.md`` shows that shrink costs
-    formation error in the normal mode, where the encoder's output is zero).
-    """
-    for cols in (slice(0, split), slice(split, layer.in_features)):
-        w = layer.weight[:, cols]
-        bound = 1.0 / math.sqrt(w.shape[1])
-        w.uniform_(-bound, bound)
-    layer.bias.uniform_(-1.0 / math.sqrt(split), 1.0 / math.sqrt(split))
-
-
-#: Column groups of o1 and o2 that are one physical 3-vector each (docs/observation.md).
-SELF_VECTOR_GROUPS = ((0, 3), (3, 6), (6, 9))
-NBR_VECTOR_GROUPS = ((0, 3), (3, 6))
-
-
 class RunningNorm(nn.Module):
     """Observation normaliser (ML-Agents' ``normalize``): ``clip((x - mean) / std, +-5)``.
 
     Statistics are buffers (saved with the weights, constants in an ONNX export), updated
     from rollouts with Chan's parallel mean/variance formula; rows where ``mask`` is False
     (neighbour padding) neither update them nor leave zero after normalisation.
-
-    ``groups`` (ours): column ranges ``(start, stop)`` that share one mean and variance,
-    pooled over their columns. Used for the three axes of a vector (velocity, slot error):
-    with per-axis statistics an axis the training missions barely excite (z: the paper's
-    pool is planar) gets a tiny variance, and an unseen vertical motion (the lemniscate)
-    is blown up to the clip; pooled, z is scaled like x and y.
     """
 
-    def __init__(self, dim: int, clip: float = 5.0,
-                 groups: tuple[tuple[int, int], ...] = ()) -> None:
+    def __init__(self, dim: int, clip: float = 5.0) -> None:
         super().__init__()
         self.register_buffer("mean", torch.zeros(dim))
         self.register_buffer("var", torch.ones(dim))
         self.register_buffer("count", torch.zeros(()))
         self.clip = clip
-        self.groups = groups
 
     @torch.no_grad()
     def update(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> None:
@@ -91,10 +61,6 @@ class RunningNorm(nn.Module):
         if n == 0:
             return
         b_mean, b_var = x.mean(0), x.var(0, unbiased=False)
-        for lo, hi in self.groups:  # pool: the variance of the group's columns stacked
-            g_mean = b_mean[lo:hi].mean()
-            b_var[lo:hi] = (b_var[lo:hi] + (b_mean[lo:hi] - g_mean) ** 2).mean()
-            b_mean[lo:hi] = g_mean
         tot = self.count + n
         delta = b_mean - self.mean
         self.mean += delta * n / tot
@@ -107,62 +73,52 @@ class RunningNorm(nn.Module):
 
 
 #: o1 columns that come over the leader link (slot error, leader velocity) and the link
-#: flag (docs/observation.md).
+#: flag (docs/observation.md). A follower's decision is *jammed* when this flag of the
+#: observation it acts on is down: that is all the policy knows of the attack.
 LINK_FIELDS = slice(3, 9)
 LINK_FLAG = 9
-FUSE_MODES = ("concat", "fill", "fill-linear", "estimate")
+FUSE_MODES = ("concat", "estimate")
 
 
 class EncodedMLP(nn.Module):
-    """``MLP(o1 || encoder(o1, o2, mask))`` on normalised inputs (identity until updated,
-    and always when ``normalize`` is False).
+    """The trunk ``MLP`` on o1 and the encoder output, on normalised inputs (identity until
+    updated, and always when ``normalize`` is False).
 
-    ``fuse`` (how s' meets o1):
+    ``fuse`` (how the encoder output s' meets o1):
         ``"concat"``: the paper's ``MLP(o1 || s')``.
-        ``"fill"`` (ours): ``MLP(o1' || s')`` where, on a jammed follower, the blanked
-        link fields of o1 (slot error, leader velocity) are replaced by a learned linear
-        readout ``F s'`` of the encoder output (a neighbour-based estimate of them). The
-        function class is the concat one (the first layer stays linear in s'); what
-        changes is that the first layer's weights on the estimate are the weights it uses
-        on the link's own values, so the jammed mode trains the normal-mode controller
-        instead of a second one beside it. Shapes as the concat.
-        ``"fill-linear"`` (ours): as ``fill``, but the GAT's readout takes the attention
-        aggregate before the sigmoid (``GATEncoder.forward_with_aggregate``), so the
-        estimate can be an exact attention-weighted mean of linear per-neighbour estimates;
-        the trunk still gets the paper's ``s'``. Other encoders: as ``fill``.
         ``"estimate"`` (ours): the encoder is a state estimator and the trunk a controller
-        of o1 alone, ``MLP(o1*)``. A jammed follower with at least one neighbour acts on
-        ``o1* = [v_i, F agg, 1]``: the link fields replaced by the linear readout of the
-        attention aggregate (as ``fill-linear``) and the link flag up, i.e. exactly as a
-        linked follower would on those values; one without neighbours keeps its blanked
-        o1 (flag down). Measured (docs/design.md): a jammed follower given the true link
-        fields through ``fill``'s flag-down path tracked 1.5-4x worse than through the
-        linked path, so the jammed mode reuses the linked controller.
+        of o1 alone, ``MLP(o1*)``. The *link readout* ``F`` is a linear map of the
+        encoder's attention aggregate (:meth:`GATEncoder.forward_with_aggregate`; the
+        output s' for the other encoders) to the six link fields. A jammed follower with
+        at least one neighbour acts on ``o1* = [v_i, F agg, 1]``: the link fields replaced
+        by the estimate and the link flag up, i.e. exactly as a linked follower would on
+        those values; one without neighbours keeps its blanked o1 (flag down). Measured
+        (docs/design.md): a jammed follower fed the true link fields through a flag-down
+        input tracked 1.5-4x worse than through the linked path, so the jammed mode
+        reuses the linked controller.
     """
 
     def __init__(self, encoder: str, n_max: int, out_dim: int, hidden: int = 256,
-                 normalize: bool = True, input_init: str = "joint",
-                 encoder_dim: int = 0, norm_groups: str = "axis",
-                 fuse: str = "concat") -> None:
+                 normalize: bool = True, fuse: str = "concat") -> None:
         super().__init__()
         if fuse not in FUSE_MODES:
             raise ValueError(f"fuse must be one of {FUSE_MODES}, not {fuse!r}")
         self.fuse = fuse
         self.normalize = normalize
-        if norm_groups not in ("axis", "vector"):
-            raise ValueError(f"norm_groups must be 'axis' or 'vector', not {norm_groups!r}")
-        vec = norm_groups == "vector"
-        self.norm_self = RunningNorm(OBS_SELF_DIM, groups=SELF_VECTOR_GROUPS if vec else ())
-        self.norm_nbr = RunningNorm(OBS_NBR_DIM, groups=NBR_VECTOR_GROUPS if vec else ())
-        self.encoder = make_encoder(encoder, OBS_SELF_DIM, OBS_NBR_DIM, n_max, encoder_dim)
+        self.norm_self = RunningNorm(OBS_SELF_DIM)
+        self.norm_nbr = RunningNorm(OBS_NBR_DIM)
+        self.encoder = make_encoder(encoder, OBS_SELF_DIM, OBS_NBR_DIM, n_max)
         trunk_in = OBS_SELF_DIM + (0 if fuse == "estimate" else self.encoder.out_dim)
         self.trunk = mlp(trunk_in, hidden, out_dim)
-        if input_init == "per-group":
-            per_group_init(self.trunk[0], OBS_SELF_DIM)
-        elif input_init != "joint":
-            raise ValueError(f"input_init must be 'joint' or 'per-group', not {input_init!r}")
         n_link = LINK_FIELDS.stop - LINK_FIELDS.start
-        self.fill = nn.Linear(self.encoder.out_dim, n_link) if fuse != "concat" else None
+        self.link_readout = (nn.Linear(self.encoder.out_dim, n_link) if fuse == "estimate"
+                             else None)
+
+    def _load_from_state_dict(self, state_dict: dict, prefix: str, *args: Any) -> None:
+        # the link readout was called ``fill`` when the shipped weights were saved
+        for key in [k for k in state_dict if k.startswith(prefix + "fill.")]:
+            state_dict[prefix + "link_readout." + key[len(prefix) + 5:]] = state_dict.pop(key)
+        super()._load_from_state_dict(state_dict, prefix, *args)
 
     def _normalized(self, self_obs: torch.Tensor, nbr: torch.Tensor,
                     mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -173,9 +129,8 @@ class EncodedMLP(nn.Module):
 
     def _encode(self, self_obs: torch.Tensor, nbr: torch.Tensor,
                 mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The encoder output and what the fill readout reads (see ``fuse``)."""
-        if self.fuse in ("fill-linear", "estimate") and hasattr(self.encoder,
-                                                                "forward_with_aggregate"):
+        """The encoder output and what the link readout reads (see ``fuse``)."""
+        if self.fuse == "estimate" and hasattr(self.encoder, "forward_with_aggregate"):
             return self.encoder.forward_with_aggregate(self_obs, nbr, mask)
         enc = self.encoder(self_obs, nbr, mask)
         return enc, enc
@@ -191,13 +146,9 @@ class EncodedMLP(nn.Module):
         link = self_obs[..., LINK_FLAG:LINK_FLAG + 1]  # raw 1 / 0, before normalisation
         self_obs, nbr = self._normalized(self_obs, nbr, mask)
         enc, feat = self._encode(self_obs, nbr, mask)
-        if self.fuse == "estimate":
-            return self.trunk(self._estimated_self_obs(self_obs, self.fill(feat), link, mask))
-        if self.fill is not None:
-            est = self.fill(feat)
-            filled = link * self_obs[..., LINK_FIELDS] + (1.0 - link) * est
-            self_obs = torch.cat([self_obs[..., :LINK_FIELDS.start], filled,
-                                  self_obs[..., LINK_FIELDS.stop:]], dim=-1)
+        if self.link_readout is not None:
+            est = self.link_readout(feat)
+            return self.trunk(self._estimated_self_obs(self_obs, est, link, mask))
         return self.trunk(torch.cat([self_obs, enc], dim=-1))
 
     def _estimated_self_obs(self, self_obs: torch.Tensor, est: torch.Tensor,
@@ -216,9 +167,8 @@ class EncodedMLP(nn.Module):
     def link_estimate_loss(self, true_self: torch.Tensor, nbr: torch.Tensor,
                            mask: torch.Tensor) -> torch.Tensor:
         """Auxiliary loss of the link readout (ours, ``PPOConfig.aux_coef``): the squared
-        error of the link-field estimate (``F s'``, or ``F agg`` for ``fill-linear`` and
-        ``estimate``) against the true link fields, both in normalised units, as if every
-        follower were jammed.
+        error of the link-field estimate ``F agg`` against the true link fields, both in
+        normalised units, as if every follower were jammed.
 
         Args:
             true_self: ``[..., 10]`` o1 with the link up (the true slot error and leader
@@ -231,13 +181,13 @@ class EncodedMLP(nn.Module):
         is o1 blanked as the attack blanks it, so the estimator trains on the input a
         jammed follower sees, from every follower's data.
         """
-        if self.fill is None:
-            raise ValueError("link_estimate_loss needs a fill or estimate fuse")
+        if self.link_readout is None:
+            raise ValueError("link_estimate_loss needs fuse = 'estimate' (a link readout)")
         keep = torch.ones(true_self.shape[-1], dtype=true_self.dtype, device=true_self.device)
         keep[LINK_FIELDS.start:LINK_FLAG + 1] = 0.0  # slot error, leader velocity, flag
         target = (self.norm_self(true_self) if self.normalize else true_self)[..., LINK_FIELDS]
         blanked, nbr = self._normalized(true_self * keep, nbr, mask)
-        est = self.fill(self._encode(blanked, nbr, mask)[1])
+        est = self.link_readout(self._encode(blanked, nbr, mask)[1])
         has = mask.any(dim=-1).to(est.dtype)
         sq = ((est - target) ** 2).sum(-1)
         return (sq * has).sum() / has.sum().clamp_min(1.0)
@@ -251,8 +201,7 @@ class Actor(nn.Module):
     def __init__(self, encoder: str, n_max: int, hidden: int = 256,
                  init_log_std: float = math.log(1.0 / 3.0), normalize: bool = False,
                  **net_options: Any) -> None:
-        """``net_options``: the :class:`EncodedMLP` options (input_init, encoder_dim,
-        norm_groups, fuse)."""
+        """``net_options``: the :class:`EncodedMLP` options (``fuse``)."""
         super().__init__()
         self.net = EncodedMLP(encoder, n_max, ACTION_DIM, hidden, normalize, **net_options)
         self.log_std = nn.Parameter(torch.full((ACTION_DIM,), float(init_log_std)))

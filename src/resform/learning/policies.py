@@ -8,7 +8,6 @@ else its newest checkpoint.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import torch
@@ -32,7 +31,6 @@ def load_actor(name_or_dir: str | Path) -> tuple[Actor, dict[str, str]]:
     try:
         actor = Actor(meta["encoder"], int(meta["n_max"]), int(meta.get("hidden", 256)),
                       normalize=meta.get("normalize", "0") == "1",
-                      encoder_dim=int(meta.get("encoder_dim", "0")),
                       fuse=meta.get("fuse", "concat"))
         actor.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("actor.")})
     except (KeyError, RuntimeError, ValueError) as exc:
@@ -71,13 +69,8 @@ def load_policy_controller(name: str, scenario: Scenario,
                            policy_dir: str | Path | None = None) -> PolicyController:
     actor, meta = load_actor(policy_dir if policy_dir is not None else name)
     n_max = int(meta["n_max"])
-    if meta["encoder"] == "mlp" and n_max != scenario.n_max:
+    if meta["encoder"] in ("flatten", "mlp") and n_max != scenario.n_max:
         raise CheckpointError(
             f"policy '{name}' (attention-free) was trained with n_max = {n_max}; the scenario "
             f"'{scenario.name}' has n_max = {scenario.n_max}")
     return PolicyController(actor, name, int(meta.get("decision_period", "1")))
-
-
-def shipped_meta(name: str) -> dict:
-    f = shipped_dir() / name / "meta.json"
-    return json.loads(f.read_text()) if f.is_file() else {}

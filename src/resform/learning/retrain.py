@@ -18,15 +18,14 @@ import json
 import math
 import shutil
 import time
-from dataclasses import replace
 from pathlib import Path
 
-from resform.learning.config import PPOConfig, SACConfig, config_to_dict
-from resform.learning.ppo import train_ppo
-from resform.learning.sac import train_sac
+from resform.learning.config import ConfigError, PPOConfig, SACConfig, TrainConfig, config_to_dict
+from resform.learning.runs import load_run_config
+from resform.learning.train import train
 
 
-def shipped_configs() -> dict[str, PPOConfig | SACConfig]:
+def shipped_configs() -> dict[str, TrainConfig]:
     """The configurations of the shipped ``gat``, ``ppo`` (attention-free) and ``sac``."""
     # All three learn on the same scenario: the paper's pool plus randomly oriented copies
     # of it (train-tilt30, docs/scenarios.md), so that none of them meets vertical motion
@@ -35,35 +34,31 @@ def shipped_configs() -> dict[str, PPOConfig | SACConfig]:
     return {
         "gat": PPOConfig(encoder="gat", scenario="train-tilt30", fuse="estimate",
                          aux_coef=1.0, std_final=0.05),
-        "ppo": PPOConfig(encoder="mlp", scenario="train-tilt30", std_final=0.05),
+        "ppo": PPOConfig(encoder="flatten", scenario="train-tilt30", std_final=0.05),
         # 10 updates of 1024 per 10 agent-steps cost ~5 ms per agent-step on 2 cores:
         # 3 M steps would take about 4 h per seed, so the SAC baseline trains 100 k.
-        "sac": SACConfig(encoder="mlp", total_steps=100_000, scenario="train-tilt30"),
+        "sac": SACConfig(encoder="flatten", total_steps=100_000, scenario="train-tilt30"),
     }
 
 
-def _complete_run_matches(run: Path, cfg: PPOConfig | SACConfig) -> bool:
+def _complete_run_matches(run: Path, cfg: TrainConfig) -> bool:
     """A finished run with the same config (``threads`` aside) is reused, not retrained."""
     if not (run / "final" / "policy.safetensors").is_file() or not (run / "config.json").is_file():
         return False
-    # fields added after the run was made count as their defaults
-    saved = {**config_to_dict(type(cfg)()), **json.loads((run / "config.json").read_text())}
-    want = config_to_dict(cfg)
-    saved.pop("threads", None)
-    want.pop("threads", None)
-    return saved == want
+    try:
+        saved = load_run_config(run)
+    except ConfigError:
+        return False
+    return saved.replace(threads=0) == cfg.replace(threads=0)
 
 
-def train_one(name: str, cfg: PPOConfig | SACConfig, run: Path, progress: bool) -> float:
+def train_one(cfg: TrainConfig, run: Path, progress: bool) -> float:
     if _complete_run_matches(run, cfg):
         log = run / "train_log.csv"
         rows = log.read_text().strip().splitlines()
         return float(rows[-1].split(",")[2]) if len(rows) > 1 else 0.0
     t0 = time.perf_counter()
-    if isinstance(cfg, SACConfig):
-        train_sac(cfg, run, progress=progress)
-    else:
-        train_ppo(cfg, run, progress=progress)
+    train(cfg, run, progress=progress)
     return time.perf_counter() - t0
 
 
@@ -95,9 +90,9 @@ def retrain_all(root: Path, seeds: int = 3, names: tuple[str, ...] = ("gat", "pp
         pdir.mkdir(parents=True, exist_ok=True)
         runs = []
         for seed in range(seeds):
-            cfg = replace(base, seed=seed)
+            cfg = base.replace(seed=seed)
             run = root / "runs" / f"{name}_seed{seed}"
-            wall = train_one(name, cfg, run, progress)
+            wall = train_one(cfg, run, progress)
             shutil.copyfile(run / "train_log.csv", pdir / f"train_log_seed{seed}.csv")
             runs.append({"seed": seed, "run_dir": str(run), "wall_s": round(wall, 1),
                          "config": config_to_dict(cfg)})

@@ -13,7 +13,6 @@ clipped action.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass
@@ -22,26 +21,20 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from resform.learning.checkpoint import (
-    atomic_write_text,
-    flatten_optimizer,
-    list_checkpoints,
-    restore_optimizer,
-    save_checkpoint,
-)
-from resform.learning.config import SACConfig, config_from_dict, config_to_dict
-from resform.learning.networks import Actor, QCritic
-from resform.learning.ppo import (
-    _append_log,
-    _resume_from_latest,
-    _tensorboard,
-    _truncate_log,
+from resform.learning.checkpoint import flatten_optimizer, restore_optimizer
+from resform.learning.config import SACConfig
+from resform.learning.networks import LINK_FLAG, Actor, QCritic
+from resform.learning.ppo import gaussian_entropy, gaussian_log_prob, linear_decay
+from resform.learning.runs import (
+    NO_EPISODE_YET,
+    RunLog,
     checkpoint_updates,
-    gaussian_entropy,
-    gaussian_log_prob,
-    linear_decay,
     restore_rollout_state,
+    resume_from_latest,
     rollout_state_tensors,
+    start_run,
+    write_checkpoint,
+    write_final,
 )
 from resform.simulation.core import SimParams, StepOutput, reset, step
 from resform.simulation.observation import PolicyObservation
@@ -147,7 +140,7 @@ class SACTrainer:
         self.sim_steps += 1
         stats = {"mean_step_reward": float(r_sum.mean()),
                  "formation_error": float(m["formation_error"].mean()),
-                 "attacked_fraction": float(m["attacked"].float().mean())}
+                 "attacked_fraction": float((obs.self_obs[..., LINK_FLAG] == 0).float().mean())}
         if bool(self.out.done.any()):
             self.last_episode = {
                 "episode_return": float(self.ep_return.mean()),
@@ -309,25 +302,16 @@ def build_sac_trainer(cfg: SACConfig) -> SACTrainer:
 
 def train_sac(cfg: SACConfig, out_dir: str | Path, resume: bool = False,
               stop_after: int | None = None, progress: bool = True) -> SACTrainer:
-    """Train SAC into ``out_dir`` (same layout and resume semantics as :func:`train_ppo`)."""
+    """Train SAC into ``out_dir`` (same layout and resume semantics as
+    :func:`resform.learning.ppo.train_ppo`)."""
     out = Path(out_dir)
-    ck_root = out / "checkpoints"
-    if resume:
-        saved = config_from_dict(SACConfig, json.loads((out / "config.json").read_text()))
-        saved.total_steps = cfg.total_steps or saved.total_steps
-        cfg = saved
-    else:
-        if list_checkpoints(ck_root):
-            raise FileExistsError(f"{out}: already holds a training run; use --resume")
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out / "config.json", json.dumps(config_to_dict(cfg), indent=1))
+    if not resume:
+        start_run(out, cfg)
     tr = build_sac_trainer(cfg)
     if resume:
-        _resume_from_latest(tr, ck_root)  # type: ignore[arg-type]
+        resume_from_latest(tr, out)
     n_sim = math.ceil(cfg.total_steps / tr.agents)
-    log_path = out / "train_log.csv"
-    _truncate_log(log_path, tr.sim_steps, SAC_LOG_FIELDS)
-    writer = _tensorboard(out)
+    log = RunLog(out, SAC_LOG_FIELDS, tr.sim_steps)
     ck_at = checkpoint_updates(n_sim, cfg.checkpoints)
     bar = tqdm(total=n_sim * tr.agents, initial=tr.steps_done, unit="step", unit_scale=True,
                disable=not progress, desc=f"sac-{cfg.encoder}")
@@ -341,27 +325,17 @@ def train_sac(cfg: SACConfig, out_dir: str | Path, resume: bool = False,
             wall = time.perf_counter() - t0
             row = {"update": tr.sim_steps, "steps": tr.steps_done, "wall_s": round(wall, 3),
                    "samples_per_s": round((tr.steps_done - start) / max(wall, 1e-9), 1),
-                   **(tr.last_episode or {"episode_return": float("nan"),
-                                          "episode_formation_error": float("nan"),
-                                          "episode_attacked_fraction": float("nan")}),
-                   **stats}
-            _append_log(log_path, row, SAC_LOG_FIELDS)
-            if writer is not None:
-                for k, v in row.items():
-                    if k not in ("update", "steps"):
-                        writer.add_scalar(k, v, tr.steps_done)
+                   **(tr.last_episode or NO_EPISODE_YET), **stats}
+            log.write(row)
             bar.set_postfix(ret=f"{row['episode_return']:.3f}",
                             e_f=f"{row['formation_error']:.3f}")
         stopping = stop_after is not None and tr.steps_done >= stop_after
         if tr.sim_steps in ck_at or stopping:
-            res_t, res_info = tr.resume_tensors()
-            save_checkpoint(ck_root, f"step_{tr.steps_done:09d}", tr.policy_tensors(),
-                            tr.policy_meta(), res_t, res_info)
+            write_checkpoint(tr, out)
         if stopping:
             break
     bar.close()
-    if writer is not None:
-        writer.close()
+    log.close()
     if tr.sim_steps >= n_sim:
-        save_checkpoint(out, "final", tr.policy_tensors(), tr.policy_meta())
+        write_final(tr, out)
     return tr

@@ -158,14 +158,12 @@ def leader_reference(params: SimParams, state: SimState) -> tuple[torch.Tensor, 
 
 
 def reset(params: SimParams, batch: int, gen: torch.Generator,
-          traj: torch.Tensor | None = None, attack_scale: float = 1.0) -> StepOutput:
+          traj: torch.Tensor | None = None) -> StepOutput:
     """Spawn ``batch`` environments.
 
     Randomness comes only from ``gen`` (CPU generator), so equal seeds give equal episodes.
     ``traj`` optionally fixes each environment's trajectory index ``[B]``; by default one is
-    drawn uniformly from the scenario's list per environment. ``attack_scale`` in [0, 1]
-    multiplies every attacker's per-episode target probability (a training curriculum;
-    the random draws are the same whatever its value).
+    drawn uniformly from the scenario's list per environment.
     """
     scen = params.scenario
     F, N, A = scen.n_followers, scen.n_agents, len(scen.attackers)
@@ -181,7 +179,7 @@ def reset(params: SimParams, batch: int, gen: torch.Generator,
     jitter = (2.0 * torch.rand(batch, A, 3, generator=gen) - 1.0)
     dev = params.device
     draw = torch.rand(batch, A, F, generator=gen).to(dev)
-    prob = params.attacker_target_prob.reshape(A, 1) * float(attack_scale)
+    prob = params.attacker_target_prob.reshape(A, 1)
     targets = params.attacker_targets & (draw < prob)
     state = SimState(
         pos=pos.to(dev),
