@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -69,10 +71,10 @@ def test_collision_counting_and_metrics_on_known_trajectory():
     # Hovering leader; followers spawn exactly 0.3 m off their slots (ball of radius 0)
     # and hold still (zero velocity command): e_f = 0.3 m exactly. Two followers whose
     # slots are 0.1 m apart collide at every step: one collision (one pair) per step.
-    scen = make_scenario(
-        formation={"offsets": [[-0.05, 1.0, 0.0], [0.05, 1.0, 0.0], [2.0, 0.0, 0.0]]},
+    # (A scenario file may not hold such slots, so the offsets are set past validation.)
+    scen = dataclasses.replace(make_scenario(
         followers={"spawn": {"kind": "ball", "center": [0.0, 0.0, 0.3], "radius": 0.0}},
-    )
+    ), offsets=((-0.05, 1.0, 0.0), (0.05, 1.0, 0.0), (2.0, 0.0, 0.0)))
 
     def hold(meas, obs):
         return torch.zeros(*meas.ego_vel.shape[:-1], 4)

@@ -23,11 +23,14 @@ import tomllib
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Annotated, Any, Literal, get_args
 
-from resform.deployment.crazyflie import URI_SCHEMES
-from resform.simulation import fields
-from resform.simulation.scenario import TRAJECTORY_TYPES, Trajectory
+from pydantic import Field
+
+from resform.deployment.links import URI_SCHEMES
+from resform.simulation import schema
+from resform.simulation.scenario import Trajectory
+from resform.simulation.schema import UNSET, FieldError, Table
 
 __all__ = [
     "AttackerConfig",
@@ -44,9 +47,9 @@ __all__ = [
     "validate_flight_dict",
 ]
 
-LINK_TYPES = ("tello", "fake_tello", "crazyflie")
-MOCAP_KINDS = ("natnet", "simulated")
-VELOCITY_SOURCES = ("mocap", "command")
+Link = Literal["tello", "fake_tello", "crazyflie"]
+Role = Literal["leader", "follower"]
+LINK_TYPES: tuple[str, ...] = get_args(Link)
 
 
 class FlightConfigError(ValueError):
@@ -221,309 +224,166 @@ class FlightConfig:
 
 
 # --------------------------------------------------------------------------------------------
-# field helpers
+# the file's tables (field rules from resform.simulation.schema, shared with scenario files)
+# --------------------------------------------------------------------------------------------
+
+Gain = Annotated[schema.Positive, Field(le=20.0)]
+
+
+class _Mission(Table):
+    duration: schema.Positive = UNSET
+
+
+class _Leader(Table):
+    trajectory: schema.TrajectoryTable
+    kp: Gain = UNSET
+
+
+class _Formation(Table):
+    offsets: schema.Offsets = []
+    comm_range: schema.Positive = UNSET
+
+
+class _Drone(Table):
+    name: schema.Text
+    role: Role
+    order: Annotated[schema.Integer, Field(ge=0)] = UNSET
+    link: Link = "tello"
+    ip: schema.IPv4 = UNSET
+    port: schema.Port = 8889
+    rigid_body: schema.Text = UNSET
+    rigid_body_id: Annotated[schema.Integer, Field(ge=0)] = UNSET
+    rc_gain: schema.Positive = UNSET
+    yaw_gain: schema.Positive = UNSET
+    vz_gain: schema.Positive = UNSET
+    start: schema.Vec4 = UNSET
+    uri: schema.Text = UNSET
+
+
+class _Policy(Table):
+    source: schema.Text = UNSET
+    dual_mode: schema.Flag = UNSET
+    velocity: Literal["mocap", "command"] = UNSET
+    hold_ticks: Annotated[schema.Integer, Field(ge=1, le=100)] = UNSET
+    onnx_cache: schema.Text = UNSET
+
+
+class _Rates(Table):
+    control_hz: Annotated[schema.Positive, Field(ge=5.0, le=200.0)] = UNSET
+
+
+class _Control(Table):
+    hold_kp: Gain = UNSET
+    yaw_kp: Annotated[schema.NonNegative, Field(le=20.0)] = UNSET
+    velocity_filter_tau: Annotated[schema.NonNegative, Field(le=1.0)] = UNSET
+
+
+class _Limits(Table):
+    v_max: schema.PositiveVec3 = UNSET
+    yaw_rate_max: schema.NonNegative = UNSET
+    geofence_low: schema.Vec3 = UNSET
+    geofence_high: schema.Vec3 = UNSET
+    mocap_timeout: Annotated[schema.Positive, Field(le=1.0)] = UNSET  # longer blind is unsafe
+    link_timeout: schema.NonNegative = UNSET
+    hover_then_land_after: schema.NonNegative = UNSET
+    battery_min: Annotated[schema.Integer, Field(ge=0, le=100)] = UNSET
+    battery_land: Annotated[schema.Integer, Field(ge=0, le=100)] = UNSET
+    takeoff_height: schema.Positive = UNSET
+    hover_settle_s: schema.NonNegative = UNSET
+    connect_timeout: schema.Positive = UNSET
+    land_timeout: schema.Positive = UNSET
+
+
+class _Tello(Table):
+    rc_gain: schema.Positive = UNSET
+    yaw_gain: schema.Positive = UNSET
+    vz_gain: schema.Positive = UNSET
+    local_address: schema.IPv4 = UNSET
+    command_port: schema.Port = UNSET
+    state_port: schema.Port = UNSET
+    command_timeout: schema.Positive = UNSET
+    motion_timeout: schema.Positive = UNSET
+    alive_timeout: schema.Positive = UNSET
+    retries: Annotated[schema.Integer, Field(ge=0, le=10)] = UNSET
+
+
+class _Mocap(Table):
+    kind: Literal["natnet", "simulated"] = UNSET
+    server: schema.IPv4 = UNSET
+    command_port: Annotated[schema.Port, Field(ge=1)] = UNSET
+    local_address: schema.IPv4 = UNSET
+    axes: Literal["yup", "zup"] = UNSET
+    scale: schema.Positive = UNSET
+    backend: Literal["auto", "natnet", "builtin"] = UNSET
+    rate_hz: Annotated[schema.Positive, Field(le=1000.0)] = UNSET
+    connect_timeout: schema.Positive = UNSET
+    position_noise_std: schema.NonNegative = UNSET
+
+
+class _FlightFile(Table):
+    name: schema.Text = UNSET
+    description: schema.AnyText = ""
+    log: schema.Text = UNSET
+    mission: _Mission = _Mission()
+    leader: _Leader
+    formation: _Formation
+    drones: Annotated[list[_Drone], Field(min_length=1)]
+    attackers: list[schema.AttackerTable] = []
+    policy: _Policy = _Policy()
+    rates: _Rates = _Rates()
+    control: _Control = _Control()
+    limits: _Limits = _Limits()
+    tello: _Tello = _Tello()
+    mocap: _Mocap = _Mocap()
+
+
+# --------------------------------------------------------------------------------------------
+# rules across fields
 # --------------------------------------------------------------------------------------------
 
 
-def _fail(path: str, reason: str) -> NoReturn:
-    raise FlightConfigError(f"flight config field '{path}': {reason}")
-
-
-def _check_keys(d: dict, allowed: set[str], prefix: str) -> None:
-    fields.check_keys(_fail, d, allowed, prefix)
-
-
-def _table(d: dict, key: str, prefix: str, *, required: bool = False) -> dict:
-    if key not in d:
-        if required:
-            _fail(f"{prefix}{key}", "missing (required)")
-        return {}
-    v = d[key]
-    if not isinstance(v, dict):
-        _fail(f"{prefix}{key}", f"expected a table, got {type(v).__name__}")
-    return v
-
-
-def _num(d: dict, key: str, prefix: str, default: Any = ..., *, positive: bool = False,
-         nonneg: bool = False, maximum: float | None = None) -> float:
-    return fields.number(_fail, d, key, prefix, default, positive=positive, nonneg=nonneg,
-                         maximum=maximum)
-
-
-def _int(d: dict, key: str, prefix: str, default: Any = ..., *, minimum: int | None = None,
-         maximum: int | None = None) -> int:
-    return fields.integer(_fail, d, key, prefix, default, minimum=minimum, maximum=maximum)
-
-
-def _str(d: dict, key: str, prefix: str, default: Any = ..., *,
-         choices: tuple[str, ...] | None = None) -> str:
-    path = f"{prefix}{key}"
-    if key not in d:
-        if default is ...:
-            _fail(path, "missing (required)")
-        return default
-    v = d[key]
-    if not isinstance(v, str) or not v:
-        _fail(path, f"expected a non-empty string, got {v!r}")
-    if choices is not None and v not in choices:
-        _fail(path, f"must be one of {', '.join(choices)}, got {v!r}")
-    return v
-
-
-def _bool(d: dict, key: str, prefix: str, default: bool) -> bool:
-    if key not in d:
-        return default
-    v = d[key]
-    if not isinstance(v, bool):
-        _fail(f"{prefix}{key}", f"expected true or false, got {v!r}")
-    return v
-
-
-def _vec(v: Any, path: str, n: int = 3, *, positive: bool = False) -> tuple[float, ...]:
-    return fields.vector(_fail, v, path, n, positive=positive)
-
-
-def _ipv4(d: dict, key: str, prefix: str, default: Any = ...) -> str:
-    s = _str(d, key, prefix, default)
-    try:
-        return str(ipaddress.IPv4Address(s))
-    except ValueError:
-        _fail(f"{prefix}{key}", f"expected a dotted IPv4 address, got {s!r}")
-    raise AssertionError  # unreachable
-
-
-def _port(d: dict, key: str, prefix: str, default: Any = ..., *, allow_zero: bool) -> int:
-    return _int(d, key, prefix, default, minimum=0 if allow_zero else 1, maximum=65535)
-
-
-def _uri(d: dict, key: str, prefix: str) -> str:
-    s = _str(d, key, prefix)
-    scheme = s.split("://", 1)[0] + "://"
-    if scheme not in URI_SCHEMES or len(s) == len(scheme) or any(c.isspace() for c in s):
-        _fail(f"{prefix}{key}", f"expected a Crazyflie URI starting with "
-              f"{', '.join(URI_SCHEMES)} (e.g. \"radio://0/80/2M/E7E7E7E7E7\"), got {s!r}")
-    return s
-
-
-# --------------------------------------------------------------------------------------------
-# sections
-# --------------------------------------------------------------------------------------------
-
-
-def _trajectory(d: Any, path: str) -> Trajectory:
-    from resform.simulation.trajectories import TRAJECTORY_PARAMS
-
-    if not isinstance(d, dict):
-        _fail(path, f"expected a table {{ type = ..., params }}, got {type(d).__name__}")
-    ttype = d.get("type")
-    if ttype not in TRAJECTORY_TYPES:
-        _fail(f"{path}.type", f"must be one of {', '.join(TRAJECTORY_TYPES)}, got {ttype!r}")
-    defaults = TRAJECTORY_PARAMS[ttype]
-    _check_keys(d, {"type", *defaults}, f"{path}.")
-    params = {k: _num(d, k, f"{path}.", dv) for k, dv in defaults.items()}
-    for k in ("radius", "side", "length", "scale", "period", "omega", "side_time"):
-        if k in params and params[k] <= 0:
-            _fail(f"{path}.{k}", f"must be > 0, got {params[k]!r}")
-    return Trajectory(ttype, params)
-
-
-_DRONE_KEYS = {"name", "role", "order", "link", "ip", "port", "rigid_body", "rigid_body_id",
-               "rc_gain", "yaw_gain", "vz_gain", "start", "uri"}
-
-
-def _drone(d: Any, k: int) -> DroneConfig:
+def _drone(d: _Drone, k: int) -> DroneConfig:
     p = f"drones[{k}]."
-    if not isinstance(d, dict):
-        _fail(f"drones[{k}]", "expected a table")
-    _check_keys(d, _DRONE_KEYS, p)
-    name = _str(d, "name", p)
-    role = _str(d, "role", p, choices=("leader", "follower"))
-    order = _int(d, "order", p, 0 if role == "leader" else ..., minimum=0)
-    if role == "leader" and order != 0:
-        _fail(f"{p}order", f"the leader's order must be 0, got {order}")
-    if role == "follower" and order < 1:
-        _fail(f"{p}order", f"a follower's order must be >= 1 (its formation slot), got {order}")
-    link = _str(d, "link", p, "tello", choices=LINK_TYPES)
-    uri = None
-    if link == "crazyflie":
-        if "uri" not in d:
-            if "ip" in d:  # a Tello's fields: the link type is the likely mistake
-                _fail(f"{p}link", "a crazyflie is addressed by uri = \"radio://...\", not by "
-                      "ip (uri missing; is this drone a tello?)")
-            _fail(f"{p}uri", "missing (required for link = \"crazyflie\", e.g. "
-                  "\"radio://0/80/2M/E7E7E7E7E7\")")
-        uri = _uri(d, "uri", p)
-    elif "uri" in d:
-        _fail(f"{p}uri", f"only a crazyflie has a uri (a {link} is addressed by ip and port)")
-    ip = _ipv4(d, "ip", p) if link != "crazyflie" or "ip" in d else ""
-    if link == "fake_tello" and not ipaddress.IPv4Address(ip).is_loopback:
-        _fail(f"{p}ip", f"a fake_tello must be on loopback 127.0.0.0/8, got {ip}")
-    port = _port(d, "port", p, 8889, allow_zero=link == "fake_tello")  # fake: 0 = any free
-    rb = _str(d, "rigid_body", p, name)
-    rb_id = _int(d, "rigid_body_id", p, None, minimum=0) if "rigid_body_id" in d else None
-    gains = {g: (_num(d, g, p, positive=True) if g in d else None)
-             for g in ("rc_gain", "yaw_gain", "vz_gain")}
-    start = None
-    if "start" in d:
-        if link != "fake_tello":
-            _fail(f"{p}start", "only a fake_tello has a start pose")
-        start = _vec(d["start"], f"{p}start", 4)
-    return DroneConfig(name=name, role=role, order=order, link=link, ip=ip, port=port,
-                       rigid_body=rb, rigid_body_id=rb_id, start=start,  # type: ignore[arg-type]
-                       uri=uri, **gains)
+    if d.role == "follower" and not d.has("order"):
+        raise FieldError(f"{p}order", "missing (required)")
+    order = d.order if d.has("order") else 0
+    if d.role == "leader" and order != 0:
+        raise FieldError(f"{p}order", f"the leader's order must be 0, got {order}")
+    if d.role == "follower" and order < 1:
+        raise FieldError(f"{p}order", f"a follower's order must be >= 1 (its formation slot), "
+                         f"got {order}")
+    if d.link == "crazyflie":
+        if not d.has("uri"):
+            if d.has("ip"):  # a Tello's fields: the link type is the likely mistake
+                raise FieldError(f"{p}link", "a crazyflie is addressed by uri = \"radio://...\", "
+                                 "not by ip (uri missing; is this drone a tello?)")
+            raise FieldError(f"{p}uri", "missing (required for link = \"crazyflie\", e.g. "
+                             "\"radio://0/80/2M/E7E7E7E7E7\")")
+        scheme = d.uri.split("://", 1)[0] + "://"
+        if scheme not in URI_SCHEMES or len(d.uri) == len(scheme) or any(
+                c.isspace() for c in d.uri):
+            raise FieldError(f"{p}uri", f"expected a Crazyflie URI starting with "
+                             f"{', '.join(URI_SCHEMES)} (e.g. \"radio://0/80/2M/E7E7E7E7E7\"), "
+                             f"got {d.uri!r}")
+    elif d.has("uri"):
+        raise FieldError(f"{p}uri", f"only a crazyflie has a uri (a {d.link} is addressed by ip "
+                         "and port)")
+    elif not d.has("ip"):
+        raise FieldError(f"{p}ip", "missing (required)")
+    if d.link == "fake_tello" and not ipaddress.IPv4Address(d.ip).is_loopback:
+        raise FieldError(f"{p}ip", f"a fake_tello must be on loopback 127.0.0.0/8, got {d.ip}")
+    if d.port == 0 and d.link != "fake_tello":  # a fake one may take any free port
+        raise FieldError(f"{p}port", "must be >= 1, got 0")
+    if d.has("start") and d.link != "fake_tello":
+        raise FieldError(f"{p}start", "only a fake_tello has a start pose")
+    return DroneConfig(name=d.name, role=d.role, order=order, link=d.link,
+                       ip=d.ip if d.has("ip") else "", port=d.port,
+                       rigid_body=d.rigid_body if d.has("rigid_body") else d.name,
+                       **d.given("rigid_body_id", "rc_gain", "yaw_gain", "vz_gain", "start",
+                                 "uri"))
 
 
-def _limits(d: dict) -> LimitsConfig:
-    p = "limits."
-    dflt = LimitsConfig()
-    _check_keys(d, set(LimitsConfig.__dataclass_fields__), p)
-    v_max = _vec(d["v_max"], f"{p}v_max", positive=True) if "v_max" in d else dflt.v_max
-    low = _vec(d["geofence_low"], f"{p}geofence_low") if "geofence_low" in d \
-        else dflt.geofence_low
-    high = _vec(d["geofence_high"], f"{p}geofence_high") if "geofence_high" in d \
-        else dflt.geofence_high
-    for a in range(3):
-        if high[a] <= low[a]:
-            _fail(f"{p}geofence_high", f"must be > geofence_low on every axis, got low={low} "
-                  f"high={high}")
-    lim = LimitsConfig(
-        v_max=v_max,  # type: ignore[arg-type]
-        yaw_rate_max=_num(d, "yaw_rate_max", p, dflt.yaw_rate_max, nonneg=True),
-        geofence_low=low, geofence_high=high,  # type: ignore[arg-type]
-        mocap_timeout=_num(d, "mocap_timeout", p, dflt.mocap_timeout, positive=True),
-        link_timeout=_num(d, "link_timeout", p, dflt.link_timeout, nonneg=True),
-        hover_then_land_after=_num(d, "hover_then_land_after", p, dflt.hover_then_land_after,
-                                   nonneg=True),
-        battery_min=_int(d, "battery_min", p, dflt.battery_min, minimum=0, maximum=100),
-        battery_land=_int(d, "battery_land", p, dflt.battery_land, minimum=0, maximum=100),
-        takeoff_height=_num(d, "takeoff_height", p, dflt.takeoff_height, positive=True),
-        hover_settle_s=_num(d, "hover_settle_s", p, dflt.hover_settle_s, nonneg=True),
-        connect_timeout=_num(d, "connect_timeout", p, dflt.connect_timeout, positive=True),
-        land_timeout=_num(d, "land_timeout", p, dflt.land_timeout, positive=True),
-    )
-    if lim.battery_land > lim.battery_min:
-        _fail(f"{p}battery_land", f"must be <= battery_min ({lim.battery_min}), got "
-              f"{lim.battery_land}")
-    if lim.mocap_timeout > 1.0:
-        _fail(f"{p}mocap_timeout", f"must be <= 1.0 s (flying blind longer is unsafe), got "
-              f"{lim.mocap_timeout}")
-    if not low[2] < lim.takeoff_height < high[2]:
-        _fail(f"{p}takeoff_height", f"must lie inside the geofence's z range ({low[2]}, "
-              f"{high[2]}), got {lim.takeoff_height}")
-    return lim
-
-
-def _control(rates: dict, ctrl: dict, leader: dict) -> ControlConfig:
-    _check_keys(rates, {"control_hz"}, "rates.")
-    _check_keys(ctrl, {"hold_kp", "yaw_kp", "velocity_filter_tau"}, "control.")
-    dflt = ControlConfig()
-    hz = _num(rates, "control_hz", "rates.", dflt.control_hz, positive=True, maximum=200.0)
-    if hz < 5.0:
-        _fail("rates.control_hz", f"must be >= 5 Hz for a stable formation loop, got {hz}")
-    return ControlConfig(
-        control_hz=hz,
-        leader_kp=_num(leader, "kp", "leader.", dflt.leader_kp, positive=True, maximum=20.0),
-        hold_kp=_num(ctrl, "hold_kp", "control.", dflt.hold_kp, positive=True, maximum=20.0),
-        yaw_kp=_num(ctrl, "yaw_kp", "control.", dflt.yaw_kp, nonneg=True, maximum=20.0),
-        velocity_filter_tau=_num(ctrl, "velocity_filter_tau", "control.",
-                                 dflt.velocity_filter_tau, nonneg=True, maximum=1.0),
-    )
-
-
-def _tello(d: dict) -> TelloConfig:
-    p = "tello."
-    dflt = TelloConfig()
-    _check_keys(d, set(TelloConfig.__dataclass_fields__), p)
-    return TelloConfig(
-        rc_gain=_num(d, "rc_gain", p, dflt.rc_gain, positive=True),
-        yaw_gain=_num(d, "yaw_gain", p, dflt.yaw_gain, positive=True),
-        vz_gain=_num(d, "vz_gain", p, positive=True) if "vz_gain" in d else None,
-        local_address=_ipv4(d, "local_address", p, dflt.local_address),
-        command_port=_port(d, "command_port", p, dflt.command_port, allow_zero=True),
-        state_port=_port(d, "state_port", p, dflt.state_port, allow_zero=True),
-        command_timeout=_num(d, "command_timeout", p, dflt.command_timeout, positive=True),
-        motion_timeout=_num(d, "motion_timeout", p, dflt.motion_timeout, positive=True),
-        alive_timeout=_num(d, "alive_timeout", p, dflt.alive_timeout, positive=True),
-        retries=_int(d, "retries", p, dflt.retries, minimum=0, maximum=10),
-    )
-
-
-def _mocap(d: dict) -> MocapConfig:
-    p = "mocap."
-    dflt = MocapConfig()
-    _check_keys(d, set(MocapConfig.__dataclass_fields__), p)
-    kind = _str(d, "kind", p, dflt.kind, choices=MOCAP_KINDS)
-    return MocapConfig(
-        kind=kind,
-        server=_ipv4(d, "server", p, dflt.server),
-        command_port=_port(d, "command_port", p, dflt.command_port, allow_zero=False),
-        local_address=_ipv4(d, "local_address", p, dflt.local_address),
-        axes=_str(d, "axes", p, dflt.axes, choices=("yup", "zup")),
-        scale=_num(d, "scale", p, dflt.scale, positive=True),
-        backend=_str(d, "backend", p, dflt.backend, choices=("auto", "natnet", "builtin")),
-        rate_hz=_num(d, "rate_hz", p, dflt.rate_hz, positive=True, maximum=1000.0),
-        connect_timeout=_num(d, "connect_timeout", p, dflt.connect_timeout, positive=True),
-        position_noise_std=_num(d, "position_noise_std", p, dflt.position_noise_std,
-                                nonneg=True),
-    )
-
-
-def _policy(d: dict) -> PolicyConfig:
-    p = "policy."
-    _check_keys(d, set(PolicyConfig.__dataclass_fields__), p)
-    dflt = PolicyConfig()
-    return PolicyConfig(
-        source=_str(d, "source", p, dflt.source),
-        dual_mode=_bool(d, "dual_mode", p, dflt.dual_mode),
-        velocity=_str(d, "velocity", p, dflt.velocity, choices=VELOCITY_SOURCES),
-        hold_ticks=_int(d, "hold_ticks", p, dflt.hold_ticks, minimum=1, maximum=100),
-        onnx_cache=_str(d, "onnx_cache", p) if "onnx_cache" in d else None,
-    )
-
-
-_TOP_KEYS = {"name", "description", "log", "mission", "leader", "formation", "attackers",
-             "policy", "rates", "control", "limits", "tello", "mocap", "drones"}
-
-
-def validate_flight_dict(raw: Any, *, name: str = "flight", source: str = "") -> FlightConfig:
-    """Validate a parsed flight table and build a :class:`FlightConfig`.
-
-    Raises:
-        FlightConfigError: naming the first bad field and why it is bad.
-    """
-    if not isinstance(raw, dict):
-        raise FlightConfigError("flight config: expected a table at the top level")
-    _check_keys(raw, _TOP_KEYS, "")
-    fname = _str(raw, "name", "", name)
-    desc = raw.get("description", "")
-    if not isinstance(desc, str):
-        _fail("description", "expected a string")
-    log = _str(raw, "log", "", FlightConfig.log)
-
-    mission = _table(raw, "mission", "")
-    _check_keys(mission, {"duration"}, "mission.")
-    duration = _num(mission, "duration", "mission.", FlightConfig.duration, positive=True)
-
-    leader = _table(raw, "leader", "", required=True)
-    _check_keys(leader, {"trajectory", "kp"}, "leader.")
-    if "trajectory" not in leader:
-        _fail("leader.trajectory", "missing (required)")
-    traj = _trajectory(leader["trajectory"], "leader.trajectory")
-
-    formation = _table(raw, "formation", "", required=True)
-    _check_keys(formation, {"offsets", "comm_range"}, "formation.")
-    offs = formation.get("offsets", [])
-    if not isinstance(offs, list):
-        _fail("formation.offsets", f"expected a list of [x, y, z] offsets (one per follower), "
-              f"got {offs!r}")
-    offsets = tuple(_vec(o, f"formation.offsets[{k}]") for k, o in enumerate(offs))
-    comm_range = _num(formation, "comm_range", "formation.", FlightConfig.comm_range,
-                      positive=True)
-
-    drones_raw = raw.get("drones")
-    if not isinstance(drones_raw, list) or not drones_raw:
-        _fail("drones", "expected a non-empty list of [[drones]] tables")
-    drones = [_drone(d, k) for k, d in enumerate(drones_raw)]
+def _unique(drones: list[DroneConfig]) -> None:
     for field_name, what in (("name", "name"), ("rigid_body", "rigid body"),
                              ("rigid_body_id", "rigid-body id"), ("uri", "uri")):
         seen: dict[Any, int] = {}
@@ -532,77 +392,98 @@ def validate_flight_dict(raw: Any, *, name: str = "flight", source: str = "") ->
             if v is None:
                 continue
             if v in seen:
-                _fail(f"drones[{k}].{field_name}", f"duplicate {what} {v!r} (also drones"
-                      f"[{seen[v]}])")
+                raise FieldError(f"drones[{k}].{field_name}", f"duplicate {what} {v!r} (also "
+                                 f"drones[{seen[v]}])")
             seen[v] = k
     addr_seen: dict[tuple[str, int], int] = {}
     for k, d in enumerate(drones):
         if d.link == "crazyflie":  # addressed by its uri (checked above)
             continue
         if (d.ip, d.port) in addr_seen and d.port != 0:
-            _fail(f"drones[{k}].ip", f"duplicate address {d.ip}:{d.port} (also drones"
-                  f"[{addr_seen[(d.ip, d.port)]}])")
+            raise FieldError(f"drones[{k}].ip", f"duplicate address {d.ip}:{d.port} (also "
+                             f"drones[{addr_seen[(d.ip, d.port)]}])")
         addr_seen[(d.ip, d.port)] = k
+
+
+def _ordered(drones: list[DroneConfig], n_offsets: int) -> tuple[DroneConfig, ...]:
+    """Leader first, then the followers by order 1..F (one per formation slot)."""
     leaders = [k for k, d in enumerate(drones) if d.role == "leader"]
     if len(leaders) != 1:
-        _fail("drones", f"expected exactly one drone with role = \"leader\", got {len(leaders)}")
+        raise FieldError("drones", f"expected exactly one drone with role = \"leader\", got "
+                         f"{len(leaders)}")
     followers = sorted((d for d in drones if d.role == "follower"), key=lambda d: d.order)
     orders = [d.order for d in followers]
     if orders != list(range(1, len(followers) + 1)):
         k = next(k for k, d in enumerate(drones) if d.role == "follower"
                  and (orders.count(d.order) > 1 or d.order > len(followers)))
-        _fail(f"drones[{k}].order", f"follower orders must be 1..{len(followers)}, each once; "
-              f"got {sorted(orders)}")
-    if len(offsets) != len(followers):
-        _fail("formation.offsets", f"expected one offset per follower ({len(followers)}), got "
-              f"{len(offsets)}")
+        raise FieldError(f"drones[{k}].order", f"follower orders must be 1..{len(followers)}, "
+                         f"each once; got {sorted(orders)}")
+    if n_offsets != len(followers):
+        raise FieldError("formation.offsets", f"expected one offset per follower "
+                         f"({len(followers)}), got {n_offsets}")
     ordered = (drones[leaders[0]], *followers)
-    fnames = [d.name for d in followers]
+    links = {d.link for d in ordered}
+    if "fake_tello" in links and len(links) > 1:
+        real = "/".join(t for t in LINK_TYPES if t != "fake_tello" and t in links)
+        raise FieldError("drones", f"mix of fake_tello and {real} links: a flight is either "
+                         "all real or all simulated")
+    return ordered
 
-    att_raw = raw.get("attackers", [])
-    if not isinstance(att_raw, list):
-        _fail("attackers", f"expected a list of [[attackers]] tables, got "
-              f"{type(att_raw).__name__}")
+
+def _limits(t: _Limits) -> LimitsConfig:
+    lim = LimitsConfig(**t.given())
+    low, high = lim.geofence_low, lim.geofence_high
+    if any(h <= lo for lo, h in zip(low, high, strict=True)):
+        raise FieldError("limits.geofence_high", f"must be > geofence_low on every axis, got "
+                         f"low={low} high={high}")
+    if lim.battery_land > lim.battery_min:
+        raise FieldError("limits.battery_land", f"must be <= battery_min ({lim.battery_min}), "
+                         f"got {lim.battery_land}")
+    if not low[2] < lim.takeoff_height < high[2]:
+        raise FieldError("limits.takeoff_height", f"must lie inside the geofence's z range "
+                         f"({low[2]}, {high[2]}), got {lim.takeoff_height}")
+    return lim
+
+
+def _build(raw: Any, name: str, source: str) -> FlightConfig:
+    t = schema.parse(_FlightFile, raw)
+    schema.check_slots(t.formation.offsets, schema.COLLISION_DISTANCE)
+    drones = [_drone(d, k) for k, d in enumerate(t.drones)]
+    _unique(drones)
+    ordered = _ordered(drones, len(t.formation.offsets))
+    fnames = [d.name for d in ordered[1:]]
     attackers = []
-    for k, a in enumerate(att_raw):
-        p = f"attackers[{k}]."
-        if not isinstance(a, dict):
-            _fail(f"attackers[{k}]", "expected a table")
-        _check_keys(a, {"position", "range", "targets"}, p)
-        if "position" not in a:
-            _fail(f"{p}position", "missing (required)")
-        pos = _vec(a["position"], f"{p}position")
-        rng = _num(a, "range", p, positive=True)
-        tg = a.get("targets", "all")
-        if tg == "all":
-            targets = None
-        elif isinstance(tg, list) and tg:
-            for j, t in enumerate(tg):
-                if t not in fnames:
-                    _fail(f"{p}targets[{j}]", f"expected a follower name ({', '.join(fnames)}),"
-                          f" got {t!r}")
-            targets = tuple(dict.fromkeys(tg))
-        else:
-            _fail(f"{p}targets", f"expected \"all\" or a non-empty list of follower names, got "
-                  f"{tg!r}")
-        attackers.append(AttackerConfig(pos, rng, targets))  # type: ignore[arg-type]
-
-    policy = _policy(_table(raw, "policy", ""))
-    control = _control(_table(raw, "rates", ""), _table(raw, "control", ""), leader)
-    limits = _limits(_table(raw, "limits", ""))
-    tello = _tello(_table(raw, "tello", ""))
-    mocap = _mocap(_table(raw, "mocap", ""))
-    if any(d.link == "fake_tello" for d in ordered) and not all(
-            d.link == "fake_tello" for d in ordered):
-        real = "/".join(t for t in LINK_TYPES if t != "fake_tello"
-                        and any(d.link == t for d in ordered))
-        _fail("drones", f"mix of fake_tello and {real} links: a flight is either all real or "
-              "all simulated")
+    for k, a in enumerate(t.attackers):
+        schema.check_targets(a.targets, fnames, f"attackers[{k}].targets")
+        attackers.append(AttackerConfig(a.position, a.range, None if a.targets is None
+                                        else tuple(dict.fromkeys(a.targets))))
+    control = ControlConfig(**t.rates.given(), **t.control.given(),
+                            **{f"leader_{k}": v for k, v in t.leader.given("kp").items()})
     return FlightConfig(
-        name=fname, description=desc, drones=ordered, offsets=offsets,  # type: ignore[arg-type]
-        trajectory=traj, duration=duration, comm_range=comm_range, attackers=tuple(attackers),
-        policy=policy, control=control, limits=limits, tello=tello, mocap=mocap, log=log,
-        source=source, raw=copy.deepcopy(raw))
+        name=t.name if t.has("name") else name, description=t.description, drones=ordered,
+        offsets=tuple(t.formation.offsets), trajectory=Trajectory(t.leader.trajectory.type,
+                                                                  t.leader.trajectory.params()),
+        **t.mission.given(), **t.formation.given("comm_range"), **t.given("log"),
+        attackers=tuple(attackers), policy=PolicyConfig(**t.policy.given()), control=control,
+        limits=_limits(t.limits), tello=TelloConfig(**t.tello.given()),
+        mocap=MocapConfig(**t.mocap.given()), source=source, raw=copy.deepcopy(raw))
+
+
+def validate_flight_dict(raw: Any, *, name: str = "flight", source: str = "") -> FlightConfig:
+    """Validate a parsed flight table and build a :class:`FlightConfig`.
+
+    Raises:
+        FlightConfigError: ``[FILE: ]flight config field 'PATH': REASON`` for the first bad
+        field (``FILE`` when ``source`` names one).
+    """
+    where = f"{Path(source).name}: " if source else ""
+    if not isinstance(raw, dict):
+        raise FlightConfigError(f"{where}flight config: expected a table at the top level")
+    try:
+        return _build(raw, name, source)
+    except FieldError as exc:
+        raise FlightConfigError(f"{where}flight config field '{exc.path}': {exc.reason}") \
+            from None
 
 
 # --------------------------------------------------------------------------------------------

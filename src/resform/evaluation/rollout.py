@@ -12,12 +12,19 @@ Metric definitions (PAPER-NOTES section 6, ``docs/metrics.md``):
 * ``attacked_fraction``: the fraction of follower-steps whose leader link was jammed.
 
 All controllers are evaluated on identical initial conditions for a given seed.
+
+A metric that comes out NaN or infinite is never reported: :meth:`Rollout.summary` raises
+:class:`MetricError` naming the scenario, the controller and the metric, so ``resform eval``,
+``table`` and ``reproduce`` exit 2 before writing anything (the scenario loader rejects
+every value known to cause one; this is the last guard).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -28,6 +35,26 @@ from resform.simulation.observation import Measurements, PolicyObservation
 from resform.simulation.scenario import Scenario
 
 Controller = Callable[[Measurements, PolicyObservation], torch.Tensor]
+
+
+class MetricError(ValueError):
+    """A metric is NaN or infinite; the message names the scenario, controller and metric."""
+
+
+def _first_non_finite(value: Any, path: str = "") -> tuple[str, float] | None:
+    """The first NaN or infinite number in a (nested) summary, with its key path."""
+    if isinstance(value, dict):
+        items: Any = ((f"{path}.{k}" if path else str(k), v) for k, v in value.items())
+    elif isinstance(value, list):
+        items = ((f"{path}[{k}]", v) for k, v in enumerate(value))
+    else:
+        bad = isinstance(value, float) and not math.isfinite(value)
+        return (path, value) if bad else None
+    for p, v in items:
+        found = _first_non_finite(v, p)
+        if found:
+            return found
+    return None
 
 
 @dataclass
@@ -52,7 +79,20 @@ class Rollout:
         return self.scenario.dt
 
     def summary(self) -> dict:
-        """The ``results.json`` content (see module docstring for the definitions)."""
+        """The ``results.json`` content (see module docstring for the definitions).
+
+        Raises:
+            MetricError: a metric is NaN or infinite.
+        """
+        summ = self._summary()
+        found = _first_non_finite(summ)
+        if found:
+            raise MetricError(
+                f"controller '{self.controller}' on scenario '{self.scenario.name}': metric "
+                f"{found[0]} is {found[1]}, not a finite number; nothing written")
+        return summ
+
+    def _summary(self) -> dict:
         T = self.scenario.episode_steps
         ef_ep_f = self.formation_error.mean(axis=0)  # [E, F]
         cr_ep = self.collisions.sum(axis=0) / T  # [E]

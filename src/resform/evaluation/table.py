@@ -47,18 +47,23 @@ def evaluate_grid(controllers: Iterable[str], missions: Iterable[str] = BUILTIN_
             bar.set_postfix_str(f"{m} / {c}")
             ctrl = make_controller(c, scen, policy_dirs.get(c))
             rollouts[m][c] = run_episodes(scen, ctrl, c, episodes=episodes, seed=seed)
+            rollouts[m][c].summary()  # MetricError now, on a NaN/inf metric, not after the grid
             bar.update(1)
     bar.close()
     return rollouts
 
 
 def write_table(rollouts: dict[str, dict[str, Rollout]], out: Path) -> str:
-    """Write table.md / table.csv / table.json into ``out``; return the markdown."""
-    out.mkdir(parents=True, exist_ok=True)
+    """Write table.md / table.csv / table.json into ``out``; return the markdown.
+
+    Raises:
+        MetricError: a metric is NaN or infinite (before anything is written).
+    """
     paper = paper_table()["missions"]
     missions = list(rollouts)
     controllers = list(next(iter(rollouts.values())))
     summ = {m: {c: rollouts[m][c].summary() for c in controllers} for m in missions}
+    out.mkdir(parents=True, exist_ok=True)
 
     head = "| Mission | " + " | ".join(DISPLAY.get(c, c) for c in controllers) + " |"
     lines = [

@@ -15,12 +15,15 @@ import tomllib
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Annotated, Any
 
-from resform.simulation import fields
+from pydantic import Field, model_validator
 
-TRAJECTORY_TYPES = ("circle", "line_x", "line_y", "line_z", "square", "figure_eight", "lemniscate",
-                    "hover")
+from resform.simulation import schema
+from resform.simulation.schema import TRAJECTORY_TYPES, UNSET, FieldError, Table
+
+__all__ = ["TRAJECTORY_TYPES", "Attacker", "Dynamics", "Scenario", "ScenarioError", "SpawnRegion",
+           "Trajectory", "load_scenario", "scenario_to_dict", "validate_scenario_dict"]
 BUILTIN_MISSIONS = (
     "circle-no-attack",
     "circle",
@@ -106,7 +109,7 @@ class Scenario:
     trajectories: tuple[Trajectory, ...]
     attackers: tuple[Attacker, ...]
     comm_range: float = 0.8
-    collision_distance: float = 0.15
+    collision_distance: float = schema.COLLISION_DISTANCE
     dt: float = 0.02
     episode_steps: int = 1000
     leader_spawn: SpawnRegion = SpawnRegion("ball", center=(0.0, 4.0, 0.0), radius=0.5)
@@ -136,211 +139,118 @@ class Scenario:
 # --------------------------------------------------------------------------- validation
 
 
-def _fail(path: str, reason: str) -> NoReturn:
-    raise ScenarioError(f"scenario field '{path}': {reason}")
+class _Formation(Table):
+    offsets: Annotated[schema.Offsets, Field(min_length=1)]
 
 
-def _number(d: dict, key: str, path: str, *, default: Any = ..., positive: bool = False,
-            nonneg: bool = False) -> float:
-    return fields.number(_fail, d, key, path, default, positive=positive, nonneg=nonneg)
+class _Leader(Table):
+    trajectory: schema.TrajectoryTable = UNSET
+    trajectories: Annotated[list[schema.TrajectoryTable], Field(min_length=1)] = UNSET
+    spawn: schema.SpawnTable = UNSET
+    kp: schema.Positive = UNSET
+    kv: schema.NonNegative = UNSET
+
+    @model_validator(mode="after")
+    def _one_source(self) -> _Leader:
+        if self.has("trajectory") == self.has("trajectories"):
+            raise schema.invalid("give exactly one of 'trajectory' (a table) or 'trajectories' "
+                                 "(a list of tables, one drawn per episode)", ".trajectory")
+        return self
 
 
-def _integer(d: dict, key: str, path: str, *, default: Any = ..., minimum: int = 0) -> int:
-    return fields.integer(_fail, d, key, path, default, minimum=minimum)
+class _Followers(Table):
+    spawn: schema.SpawnTable = UNSET
 
 
-def _vec3(v: Any, path: str, *, nonneg: bool = False) -> tuple[float, float, float]:
-    x, y, z = fields.vector(_fail, v, path, 3, nonneg=nonneg)
-    return (x, y, z)
+class _Attacker(schema.AttackerTable):
+    jitter: schema.NonNegativeVec3 = (0.0, 0.0, 0.0)
+    target_probability: schema.Fraction = 1.0
 
 
-def _table(d: dict, key: str, path: str, *, required: bool = True) -> dict | None:
-    if key not in d:
-        if required:
-            _fail(f"{path}{key}", "missing (required)")
-        return None
-    v = d[key]
-    if not isinstance(v, dict):
-        _fail(f"{path}{key}", f"expected a table, got {type(v).__name__}")
-    return v
+class _Reward(Table):
+    lambda1: schema.NonNegative = UNSET
+    lambda2: schema.NonNegative = UNSET
 
 
-def _check_keys(d: dict, allowed: set[str], path: str) -> None:
-    fields.check_keys(_fail, d, allowed, path)
+class _Dynamics(Table):
+    tau: schema.Positive = UNSET
+    accel_max: schema.Positive = UNSET
+    v_max: schema.Positive = UNSET
+    yaw_rate_max: schema.Positive = UNSET
+    mass: schema.Positive = UNSET
 
 
-def _spawn(d: dict | None, path: str, default: SpawnRegion) -> SpawnRegion:
-    if d is None:
-        return default
-    _check_keys(d, {"kind", "low", "high", "center", "radius"}, path)
-    kind = d.get("kind")
-    if kind == "box":
-        for k in ("low", "high"):
-            if k not in d:
-                _fail(f"{path}{k}", "missing (required for kind = 'box')")
-        low, high = _vec3(d["low"], f"{path}low"), _vec3(d["high"], f"{path}high")
-        if any(h < lo for lo, h in zip(low, high, strict=True)):
-            _fail(f"{path}high", f"must be >= low component-wise, got low={low} high={high}")
-        return SpawnRegion("box", low=low, high=high)
-    if kind == "ball":
-        center = _vec3(d.get("center", [0.0, 0.0, 0.0]), f"{path}center")
-        radius = _number(d, "radius", path, nonneg=True)
-        return SpawnRegion("ball", center=center, radius=radius)
-    _fail(f"{path}kind", f"must be 'box' or 'ball', got {kind!r}")
-    raise AssertionError  # unreachable
+class _ScenarioFile(Table):
+    name: schema.Text = UNSET
+    description: schema.AnyText = ""
+    seed: Annotated[schema.Integer, Field(ge=0)] = UNSET
+    dt: Annotated[schema.Positive, Field(le=0.5)] = UNSET
+    episode_steps: Annotated[schema.Integer, Field(ge=1)] = UNSET
+    comm_range: schema.Positive = UNSET
+    collision_distance: schema.Positive = UNSET
+    n_max: Annotated[schema.Integer, Field(ge=1)] = UNSET
+    formation: _Formation
+    leader: _Leader
+    followers: _Followers = _Followers()
+    attackers: list[_Attacker] = []
+    reward: _Reward = _Reward()
+    dynamics: _Dynamics = _Dynamics()
 
 
-def _trajectory(d: Any, path: str) -> Trajectory:
-    from resform.simulation.trajectories import TILT_PARAMS, TRAJECTORY_PARAMS
-
-    if not isinstance(d, dict):
-        _fail(path, f"expected a table, got {type(d).__name__}")
-    ttype = d.get("type")
-    if ttype not in TRAJECTORY_TYPES:
-        _fail(f"{path}.type", f"must be one of {', '.join(TRAJECTORY_TYPES)}, got {ttype!r}")
-    defaults = TRAJECTORY_PARAMS[ttype]
-    _check_keys(d, {"type", *defaults, *TILT_PARAMS}, f"{path}.")
-    params = {}
-    for key, dflt in defaults.items():
-        params[key] = _number(d, key, f"{path}.", default=dflt)
-    for key in TILT_PARAMS:  # kept only when given, so untilted scenarios read as before
-        if key in d:
-            params[key] = _number(d, key, f"{path}.")
-            if not -360.0 <= params[key] <= 360.0:
-                _fail(f"{path}.{key}", f"must be in [-360, 360] degrees, got {params[key]!r}")
-    for key in ("radius", "side", "length", "scale", "period", "speed", "omega"):
-        if key in params and params[key] <= 0:
-            _fail(f"{path}.{key}", f"must be > 0, got {params[key]!r}")
-    return Trajectory(ttype, params)
+def _spawn(t: schema.BoxSpawn | schema.BallSpawn) -> SpawnRegion:
+    if isinstance(t, schema.BoxSpawn):
+        return SpawnRegion("box", low=t.low, high=t.high)
+    return SpawnRegion("ball", center=t.center, radius=t.radius)
 
 
-_TOP_KEYS = {
-    "name", "description", "seed", "dt", "episode_steps", "comm_range", "collision_distance",
-    "n_max", "formation", "leader", "followers", "attackers", "reward", "dynamics",
-}
+def _build(raw: Any, name: str) -> Scenario:
+    t = schema.parse(_ScenarioFile, raw)
+    lead = t.leader
+    trajs = [lead.trajectory] if lead.has("trajectory") else lead.trajectories
+    attackers = tuple(
+        Attacker(a.position, a.range, None if a.targets is None else tuple(sorted(set(a.targets))),
+                 a.jitter, a.target_probability) for a in t.attackers)
+    n_others = len(t.formation.offsets)
+    scen = Scenario(
+        name=t.name if t.has("name") else name,
+        description=t.description,
+        offsets=tuple(t.formation.offsets),
+        trajectories=tuple(Trajectory(x.type, x.params()) for x in trajs),
+        attackers=attackers,
+        **t.given("comm_range", "collision_distance", "dt", "episode_steps", "seed"),
+        n_max=t.n_max if t.has("n_max") else min(Scenario.n_max, n_others),
+        **{field: _spawn(table.spawn) for field, table in (("leader_spawn", lead),
+                                                            ("follower_spawn", t.followers))
+           if table.has("spawn")},
+        **{f"reward_{k}": v for k, v in t.reward.given().items()},
+        **{f"leader_{k}": v for k, v in lead.given("kp", "kv").items()},
+        dynamics=Dynamics(**t.dynamics.given()),
+    )
+    for k, a in enumerate(scen.attackers):
+        schema.check_targets(a.targets, range(n_others), f"attackers[{k}].targets")
+    if scen.dynamics.tau < scen.dt:
+        raise FieldError("dynamics.tau", f"must be >= dt ({scen.dt}) for a stable velocity "
+                         f"loop, got {scen.dynamics.tau}")
+    if scen.n_max > n_others:
+        raise FieldError("n_max", f"must be <= number of other drones ({n_others}), got "
+                         f"{scen.n_max}")
+    schema.check_slots(scen.offsets, scen.collision_distance)
+    return scen
 
 
-def validate_scenario_dict(raw: dict, *, name: str = "scenario") -> Scenario:
+def validate_scenario_dict(raw: Any, *, name: str = "scenario", source: str = "") -> Scenario:
     """Validate a parsed scenario table and build a :class:`Scenario`.
 
     Raises:
-        ScenarioError: naming the first bad field and why it is bad.
+        ScenarioError: ``[SOURCE: ]scenario field 'PATH': REASON`` for the first bad field.
     """
+    where = f"{source}: " if source else ""
     if not isinstance(raw, dict):
-        raise ScenarioError("scenario: expected a table at the top level")
-    _check_keys(raw, _TOP_KEYS, "")
-    sname = raw.get("name", name)
-    if not isinstance(sname, str) or not sname:
-        _fail("name", f"expected a non-empty string, got {sname!r}")
-    desc = raw.get("description", "")
-    if not isinstance(desc, str):
-        _fail("description", "expected a string")
-
-    formation = _table(raw, "formation", "")
-    _check_keys(formation, {"offsets"}, "formation.")
-    offs = formation.get("offsets")
-    if offs is None:
-        _fail("formation.offsets", "missing (required)")
-    if not isinstance(offs, list) or len(offs) == 0:
-        _fail("formation.offsets", f"expected a non-empty list of [x, y, z] offsets, got {offs!r}")
-    offsets = tuple(_vec3(o, f"formation.offsets[{k}]") for k, o in enumerate(offs))
-
-    leader = _table(raw, "leader", "")
-    _check_keys(leader, {"trajectory", "trajectories", "spawn", "kp", "kv"}, "leader.")
-    if ("trajectory" in leader) == ("trajectories" in leader):
-        _fail("leader.trajectory", "give exactly one of 'trajectory' (a table) or "
-              "'trajectories' (a list of tables, one drawn per episode)")
-    if "trajectory" in leader:
-        trajs = (_trajectory(leader["trajectory"], "leader.trajectory"),)
-    else:
-        tl = leader["trajectories"]
-        if not isinstance(tl, list) or not tl:
-            _fail("leader.trajectories", "expected a non-empty list of trajectory tables")
-        trajs = tuple(_trajectory(t, f"leader.trajectories[{k}]") for k, t in enumerate(tl))
-    leader_spawn = _spawn(_table(leader, "spawn", "leader.", required=False), "leader.spawn.",
-                          Scenario.leader_spawn)
-    leader_kp = _number(leader, "kp", "leader.", default=Scenario.leader_kp, positive=True)
-    leader_kv = _number(leader, "kv", "leader.", default=Scenario.leader_kv, nonneg=True)
-
-    followers = _table(raw, "followers", "", required=False) or {}
-    _check_keys(followers, {"spawn"}, "followers.")
-    follower_spawn = _spawn(_table(followers, "spawn", "followers.", required=False),
-                            "followers.spawn.", Scenario.follower_spawn)
-
-    att_raw = raw.get("attackers", [])
-    if not isinstance(att_raw, list):
-        _fail("attackers", f"expected a list of attacker tables, got {type(att_raw).__name__}")
-    attackers = []
-    for k, a in enumerate(att_raw):
-        p = f"attackers[{k}]."
-        if not isinstance(a, dict):
-            _fail(f"attackers[{k}]", "expected a table")
-        _check_keys(a, {"position", "range", "targets", "jitter", "target_probability"}, p)
-        if "position" not in a:
-            _fail(f"{p}position", "missing (required)")
-        pos = _vec3(a["position"], f"{p}position")
-        rng = _number(a, "range", p, positive=True)
-        tg = a.get("targets", "all")
-        if tg == "all":
-            targets = None
-        elif isinstance(tg, list) and tg:
-            for j, t in enumerate(tg):
-                if isinstance(t, bool) or not isinstance(t, int):
-                    _fail(f"{p}targets[{j}]", f"expected a follower index, got {t!r}")
-                if not 0 <= t < len(offsets):
-                    _fail(f"{p}targets[{j}]",
-                          f"follower index {t} out of range 0..{len(offsets) - 1}")
-            targets = tuple(sorted(set(tg)))
-        else:
-            _fail(f"{p}targets", f"expected \"all\" or a non-empty list of follower indices, "
-                  f"got {tg!r}")
-        jitter = _vec3(a.get("jitter", [0.0, 0.0, 0.0]), f"{p}jitter", nonneg=True)
-        prob = _number(a, "target_probability", p, default=1.0, positive=True)
-        if prob > 1.0:
-            _fail(f"{p}target_probability", f"must be <= 1, got {prob}")
-        attackers.append(Attacker(pos, rng, targets, jitter, prob))
-
-    reward = _table(raw, "reward", "", required=False) or {}
-    _check_keys(reward, {"lambda1", "lambda2"}, "reward.")
-
-    dyn = _table(raw, "dynamics", "", required=False) or {}
-    _check_keys(dyn, {"tau", "accel_max", "v_max", "yaw_rate_max", "mass"}, "dynamics.")
-    dynamics = Dynamics(**{
-        k: _number(dyn, k, "dynamics.", default=getattr(Dynamics, k), positive=True)
-        for k in ("tau", "accel_max", "v_max", "yaw_rate_max", "mass")
-    })
-
-    n_agents = len(offsets) + 1
-    scen = Scenario(
-        name=sname,
-        description=desc,
-        offsets=offsets,
-        trajectories=trajs,
-        attackers=tuple(attackers),
-        comm_range=_number(raw, "comm_range", "", default=Scenario.comm_range, positive=True),
-        collision_distance=_number(raw, "collision_distance", "",
-                                   default=Scenario.collision_distance, positive=True),
-        dt=_number(raw, "dt", "", default=Scenario.dt, positive=True),
-        episode_steps=_integer(raw, "episode_steps", "", default=Scenario.episode_steps,
-                               minimum=1),
-        leader_spawn=leader_spawn,
-        follower_spawn=follower_spawn,
-        n_max=_integer(raw, "n_max", "", default=min(Scenario.n_max, n_agents - 1), minimum=1),
-        seed=_integer(raw, "seed", "", default=0, minimum=0),
-        reward_lambda1=_number(reward, "lambda1", "reward.", default=0.1, nonneg=True),
-        reward_lambda2=_number(reward, "lambda2", "reward.", default=0.5, nonneg=True),
-        leader_kp=leader_kp,
-        leader_kv=leader_kv,
-        dynamics=dynamics,
-    )
-    if scen.dt > 0.5:
-        _fail("dt", f"must be <= 0.5 s for a stable integration, got {scen.dt}")
-    if scen.dynamics.tau < scen.dt:
-        _fail("dynamics.tau", f"must be >= dt ({scen.dt}) for a stable velocity loop, "
-              f"got {scen.dynamics.tau}")
-    if scen.n_max > n_agents - 1:
-        _fail("n_max", f"must be <= number of other drones ({n_agents - 1}), got {scen.n_max}")
-    return scen
+        raise ScenarioError(f"{where}scenario: expected a table at the top level")
+    try:
+        return _build(raw, name)
+    except FieldError as exc:
+        raise ScenarioError(f"{where}scenario field '{exc.path}': {exc.reason}") from None
 
 
 def _to_dict(s: Scenario) -> dict:
@@ -398,7 +308,7 @@ def load_scenario(source: str | Path) -> Scenario:
     src = str(source)
     if src in BUILTIN_MISSIONS or src in TRAINING_SCENARIOS:
         text = resources.files("resform.simulation").joinpath(f"scenarios/{src}.toml").read_text()
-        name = src
+        name, where = src, f"{src}.toml"
     else:
         path = Path(src)
         if not path.is_file():
@@ -406,9 +316,9 @@ def load_scenario(source: str | Path) -> Scenario:
                 f"scenario '{src}': not a built-in mission ({', '.join(BUILTIN_MISSIONS)}) "
                 f"and no such file")
         text = path.read_text()
-        name = path.stem
+        name, where = path.stem, path.name
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"scenario '{src}': TOML syntax error: {exc}") from exc
-    return validate_scenario_dict(raw, name=name)
+    return validate_scenario_dict(raw, name=name, source=where)

@@ -22,6 +22,10 @@ that, e.g., a circle can be flown in a vertical plane.
 
 The square's per-side profile has zero velocity at each corner, so the leader's
 acceleration stays bounded (a constant-speed square has infinite corner acceleration).
+
+The parameters, their defaults and their bounds are declared once, in
+:mod:`resform.simulation.schema` (one table model per type), and read by both the scenario
+and the flight-config loaders; :data:`TRAJECTORY_PARAMS` is derived from it.
 """
 
 from __future__ import annotations
@@ -33,29 +37,16 @@ from typing import Any
 from array_api_compat import array_namespace
 
 from resform.simulation.scenario import Trajectory
+from resform.simulation.schema import TILT_PARAMS, TRAJECTORY_PARAMS
 
-TRAJECTORY_PARAMS: dict[str, dict[str, float]] = {
-    "circle": {"radius": 2.0, "omega": 1.0},
-    "line_x": {"length": 4.0, "period": 8.0},
-    "line_y": {"length": 4.0, "period": 8.0},
-    "line_z": {"length": 4.0, "period": 8.0},
-    "square": {"side": 3.0, "side_time": 3.0},
-    "figure_eight": {"scale": 1.2, "omega": 1.0},
-    "lemniscate": {"scale": 1.2, "omega": 1.0},
-    "hover": {},
-}
+__all__ = ["TILT_PARAMS", "TRAJECTORY_PARAMS", "evaluate", "evaluate_numpy", "position_function",
+           "reference_table", "tilt_matrix"]
 
 PositionFn = Callable[[Any], Any]
 
 # The square's corners and side directions (unit side, scaled by the side length).
 _CORNERS = ((0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0))
 _DIRS = ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))
-
-
-#: Optional parameters of every trajectory type: the shape rotated by ``tilt`` degrees
-#: about the horizontal axis at azimuth ``tilt_axis`` degrees from +x (right-hand rule), so
-#: a planar path can fly in a tilted or vertical plane.
-TILT_PARAMS = ("tilt", "tilt_axis")
 
 
 def tilt_matrix(tilt_deg: float, axis_deg: float) -> list[list[float]]:
