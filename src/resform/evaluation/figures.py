@@ -479,86 +479,25 @@ def _render_blitted(fig: Figure, dynamic: list, update, frames: list[int]) -> li
     return images
 
 
-_PLAYER = """<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>__TITLE__</title>
-<style>
- body { font-family: sans-serif; margin: 1em; }
- #controls { margin-top: 0.4em; display: flex; gap: 0.5em; align-items: center; }
- #slider { width: 420px; } button { min-width: 2.5em; }
-</style></head>
-<body>
-<h3>__TITLE__</h3>
-<img id="frame" alt="replay frame">
-<div id="controls">
- <button id="first" title="first frame">|&#9664;</button>
- <button id="prev" title="previous frame (left arrow)">&#9664;|</button>
- <button id="play" title="play / pause (space)">&#9654;</button>
- <button id="next" title="next frame (right arrow)">|&#9654;</button>
- <input id="slider" type="range" min="0" value="0">
- <span id="label"></span>
- <label>speed <select id="speed"><option>0.25</option><option>0.5</option>
-  <option selected>1</option><option>2</option><option>4</option></select></label>
- <label><input id="loop" type="checkbox" checked> loop</label>
-</div>
-<script>
-const frames = __FRAMES__;
-const times = __TIMES__;
-const fps = __FPS__;
-const img = document.getElementById("frame"), slider = document.getElementById("slider");
-const label = document.getElementById("label"), playBtn = document.getElementById("play");
-let i = 0, timer = null;
-slider.max = frames.length - 1;
-function show(k) {
-  i = Math.max(0, Math.min(frames.length - 1, k));
-  img.src = "data:image/png;base64," + frames[i];
-  slider.value = i;
-  label.textContent = "t = " + times[i].toFixed(2) + " s  (frame " + (i + 1) + "/"
-    + frames.length + ")";
-}
-function stop() { clearInterval(timer); timer = null; playBtn.innerHTML = "&#9654;"; }
-function play() {
-  if (timer) { stop(); return; }
-  if (i >= frames.length - 1) show(0);
-  playBtn.innerHTML = "&#10074;&#10074;";
-  const speed = parseFloat(document.getElementById("speed").value);
-  timer = setInterval(() => {
-    if (i >= frames.length - 1) {
-      if (document.getElementById("loop").checked) show(0); else stop();
-    } else show(i + 1);
-  }, 1000 / (fps * speed));
-}
-document.getElementById("first").onclick = () => { stop(); show(0); };
-document.getElementById("prev").onclick = () => { stop(); show(i - 1); };
-document.getElementById("next").onclick = () => { stop(); show(i + 1); };
-playBtn.onclick = play;
-slider.oninput = () => { stop(); show(parseInt(slider.value)); };
-document.getElementById("speed").onchange = () => { if (timer) { stop(); play(); } };
-document.addEventListener("keydown", (e) => {
-  if (e.key === " ") { e.preventDefault(); play(); }
-  else if (e.key === "ArrowLeft") { stop(); show(i - 1); }
-  else if (e.key === "ArrowRight") { stop(); show(i + 1); }
-});
-show(0);
-play();
-</script>
-</body></html>
-"""
-
-
 def _html_player(images: list, times: list[float], fps: int, title: str) -> str:
     """A self-contained HTML page (frames inlined as base64 PNG) with play/pause, step,
-    a scrub slider, speed and loop controls."""
+    a scrub slider, speed and loop controls; the page is the package's
+    ``evaluation/templates/replay_player.html`` with its ``__TITLE__``, ``__FRAMES__``,
+    ``__TIMES__`` and ``__FPS__`` filled in."""
     import base64
     import html
     import io
     import json
+    from importlib import resources
 
+    player = (resources.files("resform.evaluation") / "templates" / "replay_player.html"
+              ).read_text(encoding="utf-8")
     encoded = []
     for im in images:
         bio = io.BytesIO()
         im.quantize(colors=256, method=2).save(bio, format="PNG")  # 2 = fast octree
         encoded.append(base64.b64encode(bio.getvalue()).decode("ascii"))
-    return (_PLAYER.replace("__TITLE__", html.escape(title))
+    return (player.replace("__TITLE__", html.escape(title))
             .replace("__FRAMES__", json.dumps(encoded))
             .replace("__TIMES__", json.dumps([round(t, 4) for t in times]))
             .replace("__FPS__", str(int(fps))))
