@@ -7,8 +7,8 @@ read, staleness and safety checks
 (poses, geofence), velocity estimate, the leader law, the followers' observation with the
 training code (``under_attack`` + ``measure`` + ``policy_observation``, on NumPy arrays,
 batch 1), the ONNX policy (onnxruntime, one thread), limits, heading hold and the body-frame
-conversion. No network (dry run: nothing is sent); the log write after the commands is
-timed separately. torch is not imported (the runtime does not need it).
+conversion that is logged. No network (dry run: nothing is sent); the log write after the
+commands is timed separately. torch is not imported (the runtime does not need it).
 
 Reported: p50 / p99 of the tick's compute (``FlightRuntime.tick_compute_s``: from reading
 the poses to the commands being ready), of the whole tick including the log record, and
@@ -48,10 +48,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", help="write {p50_ms, p99_ms, ...} here")
     args = ap.parse_args(argv)
 
-    from resform.deployment.flight import FlightRuntime, OnnxPolicy, resolve_policy_onnx
+    from resform.deployment.flight import FlightRuntime
     from resform.deployment.flight_config import load_flight_config
     from resform.deployment.flight_log import FlightLogWriter
-    from resform.deployment.mocap import Pose, PoseSource
+    from resform.deployment.policy import OnnxPolicy, resolve_policy_onnx
+    from resform.deployment.pose import Pose, PoseSource
     from resform.deployment.safety import DroneStatus
     from resform.learning.locate import shipped_policy_names
 

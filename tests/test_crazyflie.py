@@ -16,12 +16,7 @@ import pytest
 from conftest import to_toml
 
 from resform.deployment import crazyflie as cf_mod
-from resform.deployment.crazyflie import (
-    CrazyflieError,
-    CrazyflieLink,
-    body_to_world,
-    vbat_to_percent,
-)
+from resform.deployment.crazyflie import CrazyflieError, CrazyflieLink, vbat_to_percent
 from resform.deployment.flight import FlightRuntime
 from resform.deployment.flight_config import (
     FlightConfigError,
@@ -31,8 +26,7 @@ from resform.deployment.flight_config import (
 )
 from resform.deployment.flight_log import read_flight_log
 from resform.deployment.links import DroneLink, LinkError
-from resform.deployment.mocap import SimulatedPoseSource
-from resform.deployment.safety import world_to_body
+from resform.deployment.simulated_mocap import SimulatedPoseSource
 
 URI = "radio://0/80/2M/E7E7E7E7E7"
 FAST = {"takeoff_duration": 0.05, "land_duration": 0.05, "estimator_settle_s": 0.01,
@@ -247,7 +241,7 @@ def flying_link(fake: FakeCflib, **kw) -> CrazyflieLink:
     """Connected, taken off (extpos forwarded) and hovering."""
     link = make_link(fake, **kw)
     link.connect(timeout=1.0)
-    link.send_external_position(0.0, 0.0, 0.0)
+    link.send_mocap_pose((0.0, 0.0, 0.0), 0.0)
     link.takeoff()
     assert link.state == "hovering" and link.flush()
     return link
@@ -267,17 +261,16 @@ def last_velocity(link: CrazyflieLink, fake: FakeCflib) -> tuple:
 def test_connect_sequence_and_battery() -> None:
     fake = FakeCflib(vbat=4.0)
     link = make_link(fake)
-    assert not link.is_alive() and link.battery() is None
+    assert not link.is_alive() and link.battery(query=True) is None
     link.connect(timeout=1.0)
     assert fake.names() == ["init_drivers", "Crazyflie", "SyncCrazyflie", "open_link",
                             "wait_for_params", "param", "param", "log.add_config", "log.start"]
     assert fake.of("SyncCrazyflie") == [("SyncCrazyflie", URI)]
     assert fake.of("param") == [("param", "commander.enHighLevel", "1"),
                                 ("param", "stabilizer.estimator", "2")]
-    assert fake.of("log.add_config") == [("log.add_config", "resform",
-                                          ("pm.vbat", "stabilizer.yaw"))]
+    assert fake.of("log.add_config") == [("log.add_config", "resform", ("pm.vbat",))]
     assert fake.confs[0].period_in_ms == 100
-    assert link.is_alive() and link.battery() == 83 and link.battery(query=False) == 83
+    assert link.is_alive() and link.battery(query=True) == 83 and link.battery(query=False) == 83
     link.connect(timeout=1.0)  # idempotent
     other = make_link(fake, use_extpos=False)
     other.connect(timeout=1.0)  # init_drivers once per process, no estimator switch
@@ -288,7 +281,7 @@ def test_connect_sequence_and_battery() -> None:
         lk.close()  # idempotent
     assert len(fake.of("close_link")) == 2 and not link.is_alive()
     with pytest.raises(LinkError, match="closed"):
-        link.send_velocity_body(0.1, 0.0, 0.0, 0.0)
+        link.send_velocity_world((0.1, 0.0, 0.0), 0.0, 0.0)
 
 
 def test_takeoff_and_land_sequence() -> None:
@@ -299,8 +292,7 @@ def test_takeoff_and_land_sequence() -> None:
         link.takeoff()  # a mocap-less Crazyflie must not take off
     assert link.state == "connected"
     link.hold()  # on the ground: dropped
-    link.send_external_position(1.0, 2.0, 0.05)
-    link.set_yaw(0.3)
+    link.send_mocap_pose((1.0, 2.0, 0.05), 0.3)
     assert link.flush()
     fake.calls.clear()
     link.takeoff()
@@ -310,9 +302,9 @@ def test_takeoff_and_land_sequence() -> None:
         ("param", "kalman.resetEstimation", "1"), ("param", "kalman.resetEstimation", "0"),
         ("hl.takeoff", pytest.approx(1.05), 0.05, {"yaw": None})]
     assert link.state == "hovering"
-    link.send_external_position(1.0, 2.0, 1.0)
+    link.send_mocap_pose((1.0, 2.0, 1.0), 0.0)
     assert link.flush() and fake.calls[-1] == ("extpos", 1.0, 2.0, 1.0)
-    link.send_velocity_body(0.2, 0.0, 0.0, 0.0)
+    link.send_velocity_world((0.2 * math.cos(0.3), 0.2 * math.sin(0.3), 0.0), 0.0, 0.3)
     v = last_velocity(link, fake)  # forward at yaw 0.3
     assert link.state == "velocity" and v[1:3] == (pytest.approx(0.2 * math.cos(0.3)),
                                                    pytest.approx(0.2 * math.sin(0.3)))
@@ -322,7 +314,7 @@ def test_takeoff_and_land_sequence() -> None:
                           ("hl.stop",)]
     assert link.state == "landed"
     link.land()  # on the ground: nothing to do
-    link.send_velocity_body(0.2, 0.0, 0.0, 0.0)  # dropped
+    link.send_velocity_world((0.2, 0.0, 0.0), 0.0, 0.0)  # dropped
     assert link.flush() and fake.calls[-1] == ("hl.stop",)
     link.close()
 
@@ -331,7 +323,7 @@ def test_land_interrupts_a_takeoff_and_emergency_stops_everything() -> None:
     fake = FakeCflib()
     link = make_link(fake, takeoff_duration=5.0)
     link.connect(timeout=1.0)
-    link.send_external_position(0.0, 0.0, 0.0)
+    link.send_mocap_pose((0.0, 0.0, 0.0), 0.0)
     errors: list[BaseException] = []
 
     def takeoff() -> None:
@@ -345,7 +337,7 @@ def test_land_interrupts_a_takeoff_and_emergency_stops_everything() -> None:
     deadline = time.monotonic() + 2.0
     while not fake.of("hl.takeoff") and time.monotonic() < deadline:
         time.sleep(0.005)
-    link.send_velocity_body(0.5, 0.0, 0.0, 0.0)  # during the take-off: dropped
+    link.send_velocity_world((0.5, 0.0, 0.0), 0.0, 0.0)  # during the take-off: dropped
     assert not fake.of("velocity")
     t0 = time.monotonic()
     link.land()
@@ -355,12 +347,12 @@ def test_land_interrupts_a_takeoff_and_emergency_stops_everything() -> None:
 
     fake2 = FakeCflib()
     link2 = flying_link(fake2)
-    link2.send_velocity_body(0.3, 0.0, 0.0, 0.0)
+    link2.send_velocity_world((0.3, 0.0, 0.0), 0.0, 0.0)
     assert last_velocity(link2, fake2)[1] == pytest.approx(0.3)
     link2.emergency()
     assert fake2.names()[-2:] == ["stop_setpoint", "hl.stop"] and link2.state == "emergency"
     n = len(fake2.calls)
-    link2.send_velocity_body(0.3, 0.0, 0.0, 0.0)  # would override the stop: dropped
+    link2.send_velocity_world((0.3, 0.0, 0.0), 0.0, 0.0)  # would override the stop: dropped
     link2.hold()
     time.sleep(0.05)
     assert link2.flush() and len(fake2.calls) == n
@@ -372,30 +364,20 @@ def test_land_interrupts_a_takeoff_and_emergency_stops_everything() -> None:
 
 
 @pytest.mark.parametrize("new_yaw, sign", [(True, 1.0), (False, -1.0)])
-def test_body_to_world_and_yaw_rate(new_yaw: bool, sign: float) -> None:
+def test_world_setpoint_and_yaw_rate(new_yaw: bool, sign: float) -> None:
     fake = FakeCflib(new_yaw=new_yaw)
     link = flying_link(fake)
     assert link.yaw_rate_sign == sign
-    link.set_yaw(math.pi / 2)  # facing +y (north)
-    link.send_velocity_body(0.5, 0.0, 0.0, 0.0)  # forward -> +y world
-    _, vx, vy, vz, rate = last_velocity(link, fake)
-    assert (vx, vy, vz, rate) == (pytest.approx(0.0, abs=1e-12), pytest.approx(0.5), 0.0, 0.0)
-    link.send_velocity_body(0.0, 0.5, 0.2, 0.0)  # left -> -x world
-    assert last_velocity(link, fake)[1:4] == (pytest.approx(-0.5),
-                                              pytest.approx(0.0, abs=1e-12), 0.2)
+    # the set-point is world-frame: sent as it is, whatever the heading that comes with it
+    for yaw in (0.0, math.pi / 2, 2.1):
+        link.send_velocity_world((0.3, -0.7, 0.1), 0.0, yaw)
+        assert last_velocity(link, fake)[1:4] == (pytest.approx(0.3), pytest.approx(-0.7),
+                                                  pytest.approx(0.1))
     # yaw rate: rad/s CCW -> deg/s, CCW positive for new cflib, negated for the legacy one
-    link.send_velocity_body(0.0, 0.0, 0.0, 0.2)
+    link.send_velocity_world((0.0, 0.0, 0.0), 0.2, 0.0)
     assert last_velocity(link, fake)[4] == pytest.approx(sign * math.degrees(0.2))
-    link.send_velocity_body(0.0, 0.0, 0.0, -0.1)
+    link.send_velocity_world((0.0, 0.0, 0.0), -0.1, 0.0)
     assert last_velocity(link, fake)[4] == pytest.approx(-sign * math.degrees(0.1))
-    # the round trip with the runtime's world -> body conversion is exact
-    yaw = 2.1
-    link.set_yaw(yaw)
-    world = np.array([0.3, -0.7, 0.1])
-    b = world_to_body(world[None], np.array([yaw]))[0]
-    link.send_velocity_body(*b, 0.0)
-    np.testing.assert_allclose(last_velocity(link, fake)[1:4], world, atol=1e-12)
-    np.testing.assert_allclose(body_to_world(*b[:2], yaw), world[:2], atol=1e-12)
     link.close()
     forced = make_link(FakeCflib(new_yaw=True), yaw_rate_sign=-1.0)
     forced.connect(timeout=1.0)
@@ -406,12 +388,11 @@ def test_body_to_world_and_yaw_rate(new_yaw: bool, sign: float) -> None:
 def test_velocity_clipping_and_bad_values() -> None:
     fake = FakeCflib()
     link = flying_link(fake, v_max=(1.0, 0.8, 0.5), yaw_rate_max=0.6)
-    link.set_yaw(0.0)
-    link.send_velocity_body(3.0, -2.0, 2.0, -5.0)
+    link.send_velocity_world((3.0, -2.0, 2.0), -5.0, 0.0)
     assert last_velocity(link, fake)[1:] == (1.0, -0.8, 0.5, pytest.approx(-math.degrees(0.6)))
-    link.send_velocity_body(0.0, 0.0, -9.0, 9.0)
+    link.send_velocity_world((0.0, 0.0, -9.0), 9.0, 0.0)
     assert last_velocity(link, fake)[1:] == (0.0, 0.0, -0.5, pytest.approx(math.degrees(0.6)))
-    link.send_velocity_body(float("nan"), 0.3, 0.1, 0.0)  # non-finite: hover
+    link.send_velocity_world((float("nan"), 0.3, 0.1), 0.0, 0.0)  # non-finite: hover
     assert last_velocity(link, fake)[1:] == (0.0, 0.0, 0.0, 0.0)
     link.close()
 
@@ -423,13 +404,13 @@ def test_battery_from_vbat_log() -> None:
     fake = FakeCflib(vbat=3.9)
     link = make_link(fake, clock=clock)
     link.connect(timeout=1.0)
-    assert link.battery() == 75
+    assert link.battery(query=True) == 75
     fake.fire(vbat=3.6)
-    assert link.battery() == 50
+    assert link.battery(query=True) == 50
     fake.fire(vbat=3.12)
     assert link.battery(query=False) == 10
     clock.t += 0.6  # no packet for longer than alive_timeout: unknown
-    assert link.battery() is None
+    assert link.battery(query=True) is None
     link.close()
 
 
@@ -448,31 +429,10 @@ def test_is_alive_follows_the_log_stream() -> None:
     link.close()
 
 
-def test_yaw_falls_back_to_the_crazyflie_log() -> None:
-    clock = Clock()
-    fake = FakeCflib(yaw_deg=90.0)
-    link = make_link(fake, clock=clock, yaw_timeout=0.5)
-    link.connect(timeout=1.0)
-    link.send_external_position(0.0, 0.0, 0.0)
-    link.takeoff()
-    link.send_velocity_body(0.5, 0.0, 0.0, 0.0)  # no set_yaw yet: the logged 90 deg
-    assert last_velocity(link, fake)[1:3] == (pytest.approx(0.0, abs=1e-12), pytest.approx(0.5))
-    link.set_yaw(math.pi)  # the runtime's yaw wins while fresh
-    link.send_velocity_body(0.5, 0.0, 0.0, 0.0)
-    assert last_velocity(link, fake)[1:3] == (pytest.approx(-0.5), pytest.approx(0.0, abs=1e-12))
-    clock.t += 0.6  # set_yaw stale and log stale: no frame, hover horizontally
-    link.send_velocity_body(0.5, 0.0, 0.3, 0.0)
-    assert last_velocity(link, fake)[1:4] == (0.0, 0.0, 0.3)
-    fake.fire(yaw_deg=0.0)
-    link.send_velocity_body(0.5, 0.0, 0.0, 0.0)
-    assert last_velocity(link, fake)[1:3] == (pytest.approx(0.5), pytest.approx(0.0))
-    link.close()
-
-
 def test_keepalive_hovers_a_stalled_loop() -> None:
     fake = FakeCflib()
     link = flying_link(fake, velocity_timeout=0.05, keepalive_interval=0.01)
-    link.send_velocity_body(0.4, 0.0, 0.0, 0.0)
+    link.send_velocity_world((0.4, 0.0, 0.0), 0.0, 0.0)
     time.sleep(0.3)
     vel = fake.of("velocity")
     assert vel[0][1] == pytest.approx(0.4) and len(vel) >= 5
@@ -614,8 +574,8 @@ class _NoPolicy:
 
 def test_runtime_flies_a_crazyflie(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """``link = "crazyflie"`` through the runtime: the link is built from the config, the
-    mocap yaw and position reach it every tick, and the world velocity the simulated
-    Crazyflie flies is the runtime's command, whatever its heading."""
+    mocap pose reaches it every tick, and the world velocity the simulated Crazyflie
+    flies is the runtime's command, whatever its heading."""
     raw = _crazyflie_raw(1)
     raw["drones"] = raw["drones"][:1]
     raw["formation"]["offsets"] = []

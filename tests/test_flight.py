@@ -23,10 +23,10 @@ import pytest
 import torch
 from conftest import to_toml
 
-from resform.deployment import flight as flight_mod
+from resform.deployment import formation as formation_mod
 from resform.deployment.fake_natnet import FakeNatNetServer
 from resform.deployment.fake_tello import FakeTello
-from resform.deployment.flight import FlightRuntime, OnnxPolicy, VelocityEstimator
+from resform.deployment.flight import FlightRuntime
 from resform.deployment.flight_config import (
     FlightConfigError,
     flight_config_dict,
@@ -34,9 +34,13 @@ from resform.deployment.flight_config import (
     validate_flight_dict,
 )
 from resform.deployment.flight_log import plot_flight, read_flight_log
-from resform.deployment.mocap import SimulatedPoseSource
-from resform.deployment.safety import clip_velocity, inside_geofence, world_to_body
-from resform.deployment.tello import TelloSwarmSocket
+from resform.deployment.formation import FormationController, VelocityEstimator
+from resform.deployment.links import DroneLink
+from resform.deployment.policy import OnnxPolicy, resolve_policy_onnx
+from resform.deployment.pose import world_to_body
+from resform.deployment.safety import clip_velocity, inside_geofence
+from resform.deployment.simulated_mocap import SimulatedPoseSource
+from resform.deployment.tello_swarm import TelloSwarmSocket
 from resform.simulation import observation as obs_mod
 
 torch.set_num_threads(1)
@@ -300,11 +304,11 @@ def test_frames_limits_and_velocity_estimate() -> None:
 
 def test_runtime_uses_the_training_observation_code(simple_policy: OnnxPolicy) -> None:
     # the very same functions, not copies
-    assert flight_mod.measure is obs_mod.measure
-    assert flight_mod.policy_observation is obs_mod.policy_observation
-    assert flight_mod.under_attack is obs_mod.under_attack
+    assert formation_mod.measure is obs_mod.measure
+    assert formation_mod.policy_observation is obs_mod.policy_observation
+    assert formation_mod.under_attack is obs_mod.under_attack
     cfg = load_flight_config("paper_flight")
-    ctl = flight_mod.FormationController(cfg, simple_policy)
+    ctl = FormationController(cfg, simple_policy)
     assert ctl.n_meas == 4 and simple_policy.n_max == 6  # 4 other drones, padded to 6
     pos = LEADER_START + np.array(cfg.offsets_all) + [0.0, 0.0, 1.0]
     pos[2, 0] += 0.1  # f3 off its slot by 10 cm
@@ -664,7 +668,6 @@ def test_fly_without_torch(tmp_path: Path) -> None:
 def test_shipped_onnx_matches_its_weights() -> None:
     """Each shipped ``policy.onnx`` is the export of the shipped weights beside it (the
     flight runtime picks it up without torch) and computes the same actions."""
-    from resform.deployment.flight import resolve_policy_onnx
     from resform.learning.locate import file_sha256, shipped_dir, shipped_policy_names
     from resform.learning.policies import load_actor
 
@@ -690,7 +693,7 @@ def test_shipped_onnx_matches_its_weights() -> None:
 
 def test_calibrate_rc_recovers_the_fake_gain() -> None:
     """A fake whose rc 100 is 1.25 m/s: the fitted gain is 80 rc units per m/s."""
-    from resform.deployment.flight import calibrate_rc
+    from resform.deployment.calibration import calibrate_rc
 
     cfg = load_flight_config("paper_flight")
     with TelloSwarmSocket("127.0.0.1", 0, 0) as swarm, FakeTello(
@@ -733,3 +736,39 @@ def test_sigint_handler_only_counts(rig_factory, simple_policy: OnnxPolicy) -> N
     rt._handle_sigints()
     rt._handle_sigints()
     assert calls == ["land:sigint", "emergency:sigint_twice"]
+
+
+def test_runtime_calls_links_only_through_the_protocol(tmp_path: Path,
+                                                       simple_policy: OnnxPolicy) -> None:
+    """A whole flight against links that accept exactly :class:`DroneLink`'s signatures
+    (``create_autospec``): a call the protocol does not have, or with arguments it does not
+    take (``battery()`` without ``query``, a body-frame ``send_velocity_body``), raises
+    inside the runtime and the flight would end in ``error:...`` instead of ``completed``."""
+    from unittest import mock
+
+    cfg_raw = flight_config_dict("paper_flight")
+    cfg_raw["mocap"] = {"kind": "simulated"}
+    cfg_raw["limits"].update(hover_settle_s=0.2)
+    cfg_raw["mission"]["duration"] = 0.5
+    cfg = validate_flight_dict(cfg_raw)
+    links = {}
+    for nm in cfg.names:
+        link = mock.create_autospec(DroneLink, instance=True)
+        link.battery.return_value = 87
+        link.is_alive.return_value = True
+        links[nm] = link
+    base = np.asarray(cfg.offsets_all) + [0.0, -1.5, 1.0]
+    src = SimulatedPoseSource({d.rigid_body: (lambda p=base[k]: (*p, 0.2))
+                               for k, d in enumerate(cfg.drones)}, rate_hz=120.0)
+    try:
+        res = FlightRuntime(cfg, links=links, policy=simple_policy, pose_source=src,
+                            log_path=tmp_path / "protocol.jsonl").run()
+    finally:
+        src.stop()
+    assert res.reason == "completed", res.events
+    for nm, link in links.items():
+        calls = {c[0] for c in link.mock_calls}
+        assert {"connect", "battery", "takeoff", "send_mocap_pose", "send_velocity_world",
+                "land"} <= calls, (nm, calls)
+        link.battery.assert_any_call(query=True)
+        link.battery.assert_any_call(query=False)

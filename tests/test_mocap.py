@@ -1,4 +1,5 @@
-"""Pose sources: frames, SimulatedPoseSource faults, NatNet over loopback against the fake server.
+"""Pose sources: frames, SimulatedPoseSource faults, NatNet over loopback against the fake server
+(and the fake server cross-checked by the PyPI ``natnet`` client, where it is installed).
 
 Network use is loopback only (127.0.0.1, unicast, ports picked by binding to port 0).
 """
@@ -15,22 +16,23 @@ import numpy as np
 import pytest
 
 from resform.deployment.fake_natnet import MALFORMED_KINDS, FakeNatNetServer
-from resform.deployment.mocap import (
-    Fault,
+from resform.deployment.natnet_source import NatNetPoseSource
+from resform.deployment.natnet_wire import (
+    RawRigidBody,
+    parse_frame_rigid_bodies,
+    parse_model_definitions,
+    split_packet,
+)
+from resform.deployment.pose import (
     MocapError,
-    NatNetPoseSource,
     Pose,
-    SimulatedPoseSource,
     axes_matrix,
     enu_to_mocap,
     mocap_to_enu,
-    natnet_package_available,
-    parse_frame_rigid_bodies,
-    parse_model_definitions,
     quaternion_from_yaw,
-    split_packet,
     yaw_from_quaternion,
 )
+from resform.deployment.simulated_mocap import Fault, SimulatedPoseSource
 
 LOCALHOST = "127.0.0.1"
 
@@ -57,13 +59,6 @@ def wait_until(pred: Callable[[], bool], timeout: float = 3.0) -> None:
         time.sleep(0.005)
 
 
-BACKENDS = [
-    "builtin",
-    pytest.param("natnet", marks=pytest.mark.skipif(not natnet_package_available(),
-                                                    reason="optional natnet package missing")),
-]
-
-
 @pytest.fixture
 def drones() -> dict[str, FakeDrone]:
     return make_drones()
@@ -76,10 +71,10 @@ def server(drones):
     srv.stop()
 
 
-@pytest.fixture(params=BACKENDS)
-def source(request, server):
+@pytest.fixture
+def source(server):
     src = NatNetPoseSource(LOCALHOST, server.port, local_address=LOCALHOST, axes="yup",
-                           connect_timeout=2.0, backend=request.param)
+                           connect_timeout=2.0)
     src.start()
     src.wait_for(["cf1", "cf2", "cf3"])
     yield src
@@ -230,12 +225,11 @@ def _check_poses(poses: dict[str, Pose], drones: dict[str, FakeDrone]) -> None:
         assert p.yaw == pytest.approx(d.yaw, abs=1e-5)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("version", [(3, 0, 0, 0), (4, 1, 0, 0)])
-def test_natnet_receives_fake_server_poses(backend, version):
+def test_natnet_receives_fake_server_poses(version):
     drones = make_drones()
     with FakeNatNetServer(drones, natnet_version=version) as srv:
-        src = NatNetPoseSource(LOCALHOST, srv.port, backend=backend, axes="yup")
+        src = NatNetPoseSource(LOCALHOST, srv.port, axes="yup")
         with src:
             assert src.server_info is not None
             assert src.server_info.natnet_version == version
@@ -262,11 +256,10 @@ def test_natnet_without_conversion_sees_motive_y_up(source, server, drones):
     _check_poses(source.latest(), drones)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_natnet_name_mapping_from_config_and_zup(backend):
+def test_natnet_name_mapping_from_config_and_zup():
     drones = make_drones()
     with FakeNatNetServer(drones, ids={"cf1": 11, "cf2": 12, "cf3": 13}, axes="zup") as srv:
-        src = NatNetPoseSource(LOCALHOST, srv.port, backend=backend, axes="zup",
+        src = NatNetPoseSource(LOCALHOST, srv.port, axes="zup",
                                bodies={"leader": 12, "wing": 13, "absent": 99})
         with src:
             poses = src.wait_for(["leader", "wing"])
@@ -275,21 +268,20 @@ def test_natnet_name_mapping_from_config_and_zup(backend):
             assert poses["wing"].yaw == pytest.approx(3.0, abs=1e-5)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_connect_timeout_without_server(backend):
+def test_connect_timeout_without_server():
     silent = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     silent.bind((LOCALHOST, 0))  # a port that receives but never answers
     try:
         port = silent.getsockname()[1]
         t0 = time.monotonic()
         with pytest.raises(MocapError, match="no NatNet server"):
-            NatNetPoseSource(LOCALHOST, port, backend=backend, connect_timeout=0.5).start()
+            NatNetPoseSource(LOCALHOST, port, connect_timeout=0.5).start()
         assert time.monotonic() - t0 < 3.0
     finally:
         silent.close()
     # nothing bound at all on that port now
     t0 = time.monotonic()
-    src = NatNetPoseSource(LOCALHOST, port, backend=backend, connect_timeout=0.3)
+    src = NatNetPoseSource(LOCALHOST, port, connect_timeout=0.3)
     with pytest.raises(MocapError):
         src.start()
     assert time.monotonic() - t0 < 3.0
@@ -352,7 +344,7 @@ def test_malformed_packets_do_not_crash(source, server, drones):
     wait_until(lambda: source.latest()["cf3"].position[2] == pytest.approx(2.5, abs=1e-5))
     _check_poses(source.latest(), drones)
     assert set(source.latest()) == {"cf1", "cf2", "cf3"}  # no garbage bodies
-    assert source.malformed_packets >= 3 * (1 if source.backend == "natnet" else 7)
+    assert source.malformed_packets >= 3 * 7
 
 
 def test_builtin_parser_rejects_each_malformed_kind(drones):
@@ -375,9 +367,7 @@ def test_builtin_parser_rejects_each_malformed_kind(drones):
 
 def test_undescribed_ids_get_fallback_names_until_described():
     # No networking: feed the source's frame/model callbacks directly.
-    from resform.deployment.mocap import RawRigidBody
-
-    src = NatNetPoseSource(backend="builtin", axes="zup")
+    src = NatNetPoseSource(axes="zup")
     body = RawRigidBody(7, (1.0, 2.0, 3.0), (0.0, 0.0, 0.0, 1.0), True)
     src._on_frame(1, [body])
     assert set(src.latest()) == {"rigid_body_7"}
@@ -395,7 +385,7 @@ def test_fake_server_start_stop_releases_resources(drones):
     for _ in range(2):
         srv.start()
         port = srv.port
-        src = NatNetPoseSource(LOCALHOST, port, backend="builtin")
+        src = NatNetPoseSource(LOCALHOST, port)
         src.start()
         src.wait_for(["cf1"])
         src.stop()
@@ -405,3 +395,30 @@ def test_fake_server_start_stop_releases_resources(drones):
         probe.bind((LOCALHOST, port))  # the port is free again
         probe.close()
     assert threading.active_count() == before
+
+
+@pytest.mark.parametrize("version", [(3, 0, 0, 0), (4, 1, 0, 0)])
+def test_fake_server_cross_checked_by_the_natnet_package(drones, version):
+    """A second, independent client of the fake server: the PyPI ``natnet`` package (where it
+    is installed; ``pip install natnet==0.3.0``) reads the same versions, ids and poses as the
+    built-in client, so the fake does not merely agree with the parser it was written with."""
+    natnet = pytest.importorskip("natnet")
+    with FakeNatNetServer(drones, natnet_version=version) as srv:
+        client = natnet.NatNetClient(server_ip_address=LOCALHOST, local_ip_address=LOCALHOST,
+                                     command_port=srv.port, use_multicast=False)
+        frames: list = []
+        client.on_data_frame_received_event.handlers.append(frames.append)
+        client.connect(timeout=2.0)
+        try:
+            assert tuple(client.server_info.nat_net_protocol_version.components) == version
+            wait_until(lambda: client.update_sync() or bool(frames))
+        finally:
+            client.shutdown()
+    bodies = {rb.id_num: rb for rb in frames[-1].rigid_bodies}
+    assert sorted(bodies) == [1, 2, 3]
+    for body_id, d in enumerate(drones.values(), start=1):
+        rb = bodies[body_id]
+        assert rb.tracking_valid
+        p, q = mocap_to_enu(rb.pos, rb.rot, "yup")
+        np.testing.assert_allclose(p, [d.x, d.y, d.z], atol=1e-5)
+        assert yaw_from_quaternion(q) == pytest.approx(d.yaw, abs=1e-5)

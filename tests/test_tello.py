@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import math
 import socket
 import threading
@@ -10,16 +11,11 @@ from collections.abc import Callable, Iterator
 
 import pytest
 
+from resform.deployment.crazyflie import CrazyflieLink
 from resform.deployment.fake_tello import FakeTello
 from resform.deployment.links import DroneLink
-from resform.deployment.tello import (
-    TelloError,
-    TelloLink,
-    TelloSwarmSocket,
-    TelloTimeout,
-    parse_state,
-    velocity_to_rc,
-)
+from resform.deployment.tello import TelloError, TelloLink, TelloSwarmSocket, TelloTimeout
+from resform.deployment.tello_protocol import parse_state, velocity_to_rc
 
 FAST = {"takeoff_duration": 0.2, "land_speed": 4.0}
 
@@ -104,13 +100,38 @@ def test_parse_state() -> None:
     assert parse_state("bat:87;nonsense;") is None
 
 
-def test_tello_link_is_a_drone_link() -> None:
-    assert issubclass(TelloLink, DroneLink)
+@pytest.mark.parametrize("driver", [TelloLink, CrazyflieLink])
+def test_drivers_implement_the_drone_link_signatures(driver: type) -> None:
+    """Each abstract method of the protocol, implemented with exactly its signature (names,
+    kinds, defaults, annotations): a driver whose ``battery`` lacks the ``query`` argument the
+    runtime passes, or that still takes body-frame velocities, fails here."""
+    abstract = sorted(DroneLink.__abstractmethods__)
+    assert "send_velocity_world" in abstract and "battery" in abstract
+    assert not getattr(driver, "__abstractmethods__", None)
+    for name in abstract:
+        want = inspect.signature(getattr(DroneLink, name))
+        got = inspect.signature(getattr(driver, name))
+        assert got == want, f"{driver.__name__}.{name}{got} != DroneLink.{name}{want}"
+    # no leftover body-frame entry point or pose hook the runtime would not call
+    assert not {"send_velocity_body", "set_yaw", "send_external_position"} & set(dir(driver))
 
 
 # ------------------------------------------------------------------------------------------
 # against fakes
 # ------------------------------------------------------------------------------------------
+
+
+def test_world_velocity_is_flown_in_the_body_frame(swarm, make_fake) -> None:
+    fake = make_fake("127.0.0.3")
+    link = make_link(swarm, fake, rc_gain=100.0)
+    link.connect(timeout=2.0)
+    link.send_velocity_world((0.3, 0.0, 0.1), 0.0, math.pi / 2)  # east, the drone faces north
+    assert wait_for(lambda: fake.rc == (30, 0, 10, 0))  # east is its right: a = +30
+    link.send_velocity_world((0.0, 0.3, 0.0), 0.0, math.pi / 2)
+    assert wait_for(lambda: fake.rc == (0, 30, 0, 0))  # north is its forward: b = +30
+    link.send_mocap_pose((1.0, 2.0, 0.5), 0.3)  # ignored: nothing is sent
+    link.hold()
+    assert wait_for(lambda: fake.rc == (0, 0, 0, 0))
 
 
 def test_connect_takeoff_rc_land(swarm, make_fake) -> None:
@@ -125,7 +146,7 @@ def test_connect_takeoff_rc_land(swarm, make_fake) -> None:
     # forward + left + CCW yaw, sent at 20 Hz for 0.6 s
     t0 = time.monotonic()
     while time.monotonic() - t0 < 0.6:
-        link.send_velocity_body(0.5, 0.3, 0.0, 0.5)
+        link.send_velocity_world((0.5, 0.3, 0.0), 0.5, 0.0)  # heading 0: body = world
         time.sleep(0.05)
     assert fake.rc == (-30, 50, 0, -29)
     assert "rc -30 50 0 -29" in fake.received()
@@ -239,7 +260,7 @@ def test_malformed_replies_do_not_crash_and_are_counted(swarm, make_fake) -> Non
     assert wait_for(lambda: swarm.unrouted_datagrams == 1)
     fake.malformed = False
     assert link.command("streamon") == "ok"
-    assert link.battery() == 87
+    assert link.battery(query=True) == 87
 
 
 def test_silent_drone_is_not_alive(swarm, make_fake) -> None:
@@ -279,7 +300,7 @@ def test_velocity_watchdog_holds_after_stale_setpoint(swarm, make_fake) -> None:
     link = make_link(swarm, fake, velocity_timeout=0.2)
     link.connect(timeout=2.0)
     link.takeoff()
-    link.send_velocity_body(0.4, 0.0, 0.0, 0.0)
+    link.send_velocity_world((0.4, 0.0, 0.0), 0.0, 0.0)
     assert wait_for(lambda: fake.rc == (0, 40, 0, 0), timeout=0.5)
     assert wait_for(lambda: fake.rc == (0, 0, 0, 0), timeout=1.0)  # watchdog sent rc 0 0 0 0
     assert link.last_rc == (0, 0, 0, 0)
@@ -290,7 +311,7 @@ def test_battery_via_query_and_state(swarm, make_fake) -> None:
     no_state = TelloLink(*fake.address, local_address="127.0.0.1", state_port=None)
     try:
         no_state.connect(timeout=2.0)
-        assert no_state.battery() == 64  # battery? query on its own socket
+        assert no_state.battery(query=True) == 64  # battery? query on its own socket
         assert no_state.battery(query=False) is None
     finally:
         no_state.close()

@@ -75,7 +75,7 @@ def _cmd_plot_flight(args: argparse.Namespace) -> int:
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
-    from resform.deployment.flight import calibrate_rc
+    from resform.deployment.calibration import calibrate_rc
 
     _limit_torch_threads()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")

@@ -14,17 +14,16 @@ Calls
   2023 on, where the high-level commander is always on; a missing parameter is not an error)
   and, with ``use_extpos``, ``stabilizer.estimator = 2`` (the Kalman filter: the only
   estimator that fuses an external position). One log block (``log_period_ms``, 100 ms)
-  carries ``pm.vbat`` and ``stabilizer.yaw``; ``connect`` returns once its first packet came,
+  carries ``pm.vbat``; ``connect`` returns once its first packet came,
   so :meth:`battery` is known for the pre-flight check. All of it runs in a worker thread
   bounded by ``timeout``.
-* ``takeoff``: with ``use_extpos``, wait for a fresh forwarded position, seed the Kalman
-  filter with it (``kalman.initialX/Y/Z``, ``kalman.initialYaw`` = the yaw from
-  :meth:`set_yaw`), reset it (``kalman.resetEstimation`` 1 then 0) and let it settle for
-  ``estimator_settle_s``; then ``high_level_commander.takeoff(z_ground + takeoff_height,
-  takeoff_duration)`` (heading kept where cflib supports ``yaw=None``) and wait
-  ``takeoff_duration``. The high-level commander then holds the hover until the first
-  velocity set-point.
-* ``send_velocity_body``: ``commander.send_velocity_world_setpoint(vx, vy, vz, yawrate)``
+* ``takeoff``: with ``use_extpos``, wait for a fresh forwarded mocap pose, seed the Kalman
+  filter with it (``kalman.initialX/Y/Z``, ``kalman.initialYaw``), reset it
+  (``kalman.resetEstimation`` 1 then 0) and let it settle for ``estimator_settle_s``; then
+  ``high_level_commander.takeoff(z_ground + takeoff_height, takeoff_duration)`` (heading
+  kept where cflib supports ``yaw=None``) and wait ``takeoff_duration``. The high-level
+  commander then holds the hover until the first velocity set-point.
+* ``send_velocity_world``: ``commander.send_velocity_world_setpoint(vx, vy, vz, yawrate)``
   (world m/s, deg/s), see "Frames" below. Set-points are dropped (not queued) while a
   take-off or landing runs (the low-level commander would override the high-level one) and
   after an emergency. cflib's send can wait (its radio driver's queue holds one packet and a
@@ -51,19 +50,13 @@ Calls
   the drone after 0.5-1 s without set-points (depending on its version) and stops the
   motors after 2 s, so a stalled control loop would otherwise drop it.
 
-Frames (design choice)
-----------------------
-The runtime computes each drone's command as a world (mocap ENU) velocity and converts it to
-the FLU body frame with the drone's *mocap* yaw, for every link alike (one code path). The
-Crazyflie's velocity set-point is a world-frame one, so this link converts back. It uses the
-same yaw the runtime used: the runtime calls :meth:`set_yaw` with the mocap yaw each tick
-before ``send_velocity_body`` (an optional hook, a no-op on :class:`DroneLink`), which makes
-body -> world the exact inverse of the runtime's world -> body, whatever the Crazyflie
-itself believes its heading is. The alternative, converting with the Crazyflie's own logged
-``stabilizer.yaw``, would rotate every command by the difference between the two yaw
-estimates and lag by a log period; it is kept only as the fallback when no :meth:`set_yaw`
-came within ``yaw_timeout`` (a caller that does not know the hook). Without either, the
-horizontal command is zeroed (hover) rather than flown in an unknown frame.
+Frames
+------
+The runtime sends every link a world (mocap ENU) velocity, and the Crazyflie's velocity
+set-point is a world-frame one: the link sends it as it is (clipped), and the heading that
+comes with it, which a body-frame vehicle needs, is not used. The Crazyflie's world frame is
+the mocap's because its estimator fuses the mocap position and starts from the mocap heading
+(below).
 
 Yaw rate: ours is rad/s, counter-clockwise positive. cflib's ``yawrate`` is deg/s; releases
 from 2025 on (their commander module defines ``TYPE_VELOCITY_WORLD_LEGACY``) take it
@@ -71,19 +64,17 @@ counter-clockwise positive for every firmware, older releases pass it to a firmw
 that negates it (clockwise positive). ``yaw_rate_sign = "auto"`` picks +1 or -1 from that
 attribute; pass +1.0 or -1.0 to override.
 
-Velocity limits clip the world components (``v_max`` per world axis, as the runtime's
-limits are world-frame) and the yaw rate (``yaw_rate_max`` rad/s).
+Limits clip each world component (``v_max`` per axis) and the yaw rate (``yaw_rate_max``).
 
 External position
 -----------------
 A Crazyflie without a positioning deck has no position estimate, and its velocity
-controller needs one: the runtime forwards each drone's motion-capture position every tick
-through the optional hook :meth:`send_external_position` (``cf.extpos.send_extpos``; only a
-fresh, valid pose is forwarded). Only the position is sent, not the orientation (the
-runtime has the yaw only, and a quaternion with roll = pitch = 0 would be fused as a wrong
-attitude); the filter's heading is aligned with the mocap at take-off through
-``kalman.initialYaw`` instead. The position frame the Crazyflie flies in is therefore the
-mocap's ENU frame, which is also the frame of the world velocity set-points.
+controller needs one: the runtime forwards each drone's fresh motion-capture pose every tick
+(:meth:`CrazyflieLink.send_mocap_pose`); the link sends its position
+(``cf.extpos.send_extpos``). Only the position, not the orientation (the runtime has the yaw
+only, and a quaternion with roll = pitch = 0 would be fused as a wrong attitude); the
+filter's heading is aligned with the mocap at take-off through ``kalman.initialYaw``, the
+forwarded yaw, instead.
 
 Not done
 --------
@@ -104,7 +95,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from resform.deployment.links import DroneLink, LinkError
+from resform.deployment.links import URI_SCHEMES, DroneLink, LinkError
 
 __all__ = [
     "URI_SCHEMES",
@@ -112,15 +103,12 @@ __all__ = [
     "VBAT_FULL",
     "CrazyflieError",
     "CrazyflieLink",
-    "body_to_world",
     "load_cflib",
     "vbat_to_percent",
 ]
 
 logger = logging.getLogger(__name__)
 
-#: URI schemes of cflib's drivers (Crazyradio, USB cable, UDP and TCP, e.g. a simulator)
-URI_SCHEMES = ("radio://", "usb://", "udp://", "tcp://")
 #: 1-cell LiPo voltages mapped to 0 % and 100 % by :func:`vbat_to_percent`
 VBAT_EMPTY = 3.0
 VBAT_FULL = 4.2
@@ -146,15 +134,6 @@ def vbat_to_percent(volts: float | None) -> int | None:
         return None
     frac = (v - VBAT_EMPTY) / (VBAT_FULL - VBAT_EMPTY)
     return int(round(100.0 * min(max(frac, 0.0), 1.0)))
-
-
-def body_to_world(vx_forward: float, vy_left: float, yaw: float) -> tuple[float, float]:
-    """FLU body (forward, left) -> world (x, y) for heading ``yaw`` (rad, CCW from +x).
-
-    The inverse of :func:`resform.deployment.safety.world_to_body`.
-    """
-    c, s = math.cos(yaw), math.sin(yaw)
-    return c * vx_forward - s * vy_left, s * vx_forward + c * vy_left
 
 
 def load_cflib() -> Any:
@@ -205,9 +184,9 @@ class CrazyflieLink(DroneLink):
         cflib's TOC cache directory (``"auto"``: ``$XDG_CACHE_HOME/resform/cflib``; ``None``:
         no cache, every connect downloads the TOCs, which can take seconds over the radio).
     log_period_ms:
-        Period of the ``pm.vbat`` / ``stabilizer.yaw`` log block.
+        Period of the ``pm.vbat`` log block.
     use_extpos:
-        Forward the mocap position (:meth:`send_external_position`), use the Kalman filter
+        Forward the mocap position (:meth:`send_mocap_pose`), use the Kalman filter
         and seed it before take-off. ``False``: the Crazyflie has its own positioning (a
         Lighthouse or Loco deck, the Flow deck).
     extpos_timeout:
@@ -215,8 +194,6 @@ class CrazyflieLink(DroneLink):
         does not count as fresh.
     estimator_settle_s:
         Pause after the Kalman reset, before the take-off (positions keep flowing).
-    yaw_timeout:
-        A :meth:`set_yaw` older than this is stale: fall back to the logged yaw.
     yaw_rate_sign:
         ``"auto"`` (from the cflib version, see the module docstring), ``1.0`` or ``-1.0``.
     velocity_timeout, keepalive_interval:
@@ -243,7 +220,6 @@ class CrazyflieLink(DroneLink):
         use_extpos: bool = True,
         extpos_timeout: float = 2.0,
         estimator_settle_s: float = 1.0,
-        yaw_timeout: float = 0.5,
         yaw_rate_sign: str | float = "auto",
         velocity_timeout: float | None = 0.3,
         keepalive_interval: float = 0.1,
@@ -273,7 +249,6 @@ class CrazyflieLink(DroneLink):
         self.use_extpos = bool(use_extpos)
         self.extpos_timeout = float(extpos_timeout)
         self.estimator_settle_s = float(estimator_settle_s)
-        self.yaw_timeout = float(yaw_timeout)
         self.velocity_timeout = velocity_timeout
         self.keepalive_interval = float(keepalive_interval)
         self.clock = clock
@@ -291,10 +266,8 @@ class CrazyflieLink(DroneLink):
         self._first_log = threading.Event()
         self._last_log = -math.inf
         self._vbat: float | None = None
-        self._log_yaw: float | None = None  # rad
-        self._yaw: float | None = None
-        self._yaw_t = -math.inf
         self._extpos: tuple[float, float, float] | None = None
+        self._extpos_yaw = 0.0  # rad, the heading of the last forwarded pose
         self._extpos_t = -math.inf
         self._ground_z = 0.0
         self._last_setpoint = -math.inf
@@ -397,13 +370,13 @@ class CrazyflieLink(DroneLink):
                 if pos is None:
                     raise CrazyflieError(
                         f"{self.name}: no external position forwarded within "
-                        f"{self.extpos_timeout} s (send_external_position); a Crazyflie "
+                        f"{self.extpos_timeout} s (send_mocap_pose); a Crazyflie "
                         "without a positioning deck needs the mocap position to fly")
-                yaw = self._current_yaw()
+                yaw = self._extpos_yaw
                 self._ground_z = pos[2]
                 params = (("kalman.initialX", pos[0]), ("kalman.initialY", pos[1]),
                           ("kalman.initialZ", pos[2]),
-                          ("kalman.initialYaw", 0.0 if yaw is None else yaw))
+                          ("kalman.initialYaw", yaw))
                 for key, value in params:
                     cf.param.set_value(key, f"{value:.4f}")
                 cf.param.set_value("kalman.resetEstimation", "1")
@@ -492,12 +465,10 @@ class CrazyflieLink(DroneLink):
                 cf.high_level_commander.stop()
         logger.warning("%s -> emergency stop", self.name)
 
-    def send_velocity_body(
-        self, vx_forward: float, vy_left: float, vz_up: float, yaw_rate: float
-    ) -> None:
-        """FLU m/s and rad/s (+CCW) -> world m/s and cflib deg/s, clipped, into the sender's
-        mailbox; dropped while a take-off or landing runs and after an emergency. Never
-        blocks; raises only when closed."""
+    def send_velocity_world(self, v_enu: Sequence[float], yaw_rate: float, yaw: float) -> None:
+        """World m/s (ENU, the set-point's own frame: ``yaw`` is not needed) and rad/s (+CCW)
+        -> cflib m/s and deg/s, clipped, into the sender's mailbox; dropped while a take-off
+        or landing runs and after an emergency. Never blocks; raises only when closed."""
         with self._cond:
             st = self._state
             if st == "closed":
@@ -507,25 +478,18 @@ class CrazyflieLink(DroneLink):
                     self._dropped_warned = True
                     logger.info("%s: velocity set-points dropped while %s", self.name, st)
                 return
-            vals = (vx_forward, vy_left, vz_up, yaw_rate)
-            if not all(math.isfinite(float(v)) for v in vals):
-                vx_forward = vy_left = vz_up = yaw_rate = 0.0
-            yaw = self._current_yaw()
-            if yaw is None:  # unknown frame: hover horizontally rather than guess
-                vx, vy = 0.0, 0.0
-            else:
-                vx, vy = body_to_world(float(vx_forward), float(vy_left), yaw)
-            vx = _clip(vx, self.v_max[0])
-            vy = _clip(vy, self.v_max[1])
-            vz = _clip(float(vz_up), self.v_max[2])
-            rate = _clip(float(yaw_rate), self.yaw_rate_max)
+            vals = [float(v) for v in (*v_enu, yaw_rate)]
+            if not all(math.isfinite(v) for v in vals):  # hover rather than fly a NaN
+                vals = [0.0, 0.0, 0.0, 0.0]
+            vx, vy, vz = (_clip(v, lim) for v, lim in zip(vals[:3], self.v_max, strict=True))
+            rate = _clip(vals[3], self.yaw_rate_max)
             self._state = "velocity"
             self._last_setpoint = self.clock()
             self._out_setpoint = (vx, vy, vz, self.yaw_rate_sign * math.degrees(rate))
             self._queued += 1
         self._wake.set()
 
-    def battery(self, query: bool = True) -> int | None:
+    def battery(self, query: bool) -> int | None:
         """Percent from the last logged ``pm.vbat`` (:func:`vbat_to_percent`), ``None`` when
         none arrived within ``alive_timeout``. ``query`` is accepted for symmetry with the
         Tello link; the value always comes from the log stream (never blocks)."""
@@ -562,28 +526,19 @@ class CrazyflieLink(DroneLink):
         logger.info("%s closed (%d set-points, %d positions sent)", self.name,
                     self.setpoints_sent, self.extpos_sent)
 
-    # -- optional pose hooks (called by the runtime each tick) --------------------------------
-
-    def set_yaw(self, yaw: float) -> None:
-        """The yaw (rad, ENU, CCW from +x) the runtime used for this tick's world -> body
-        conversion; ``send_velocity_body`` converts back with it. Never raises."""
-        y = float(yaw)
-        if math.isfinite(y):
-            with self._cond:
-                self._yaw = y
-                self._yaw_t = self.clock()
-
-    def send_external_position(self, x: float, y: float, z: float) -> None:
+    def send_mocap_pose(self, position: Sequence[float], yaw: float) -> None:
         """Forward a motion-capture position (m, ENU) to the Crazyflie's estimator
-        (``cf.extpos.send_extpos``). Fire-and-forget; ignored unless connected and
-        ``use_extpos``; never raises."""
+        (``cf.extpos.send_extpos``) and keep the heading for the take-off's
+        ``kalman.initialYaw``. Fire-and-forget; ignored unless ``use_extpos``; sent only
+        while connected; never raises."""
         if not self.use_extpos:
             return
-        p = (float(x), float(y), float(z))
-        if not all(math.isfinite(v) for v in p):
+        p = (float(position[0]), float(position[1]), float(position[2]))
+        if not all(math.isfinite(v) for v in (*p, float(yaw))):
             return
         with self._cond:
             self._extpos = p
+            self._extpos_yaw = float(yaw)
             self._extpos_t = self.clock()
             self._cond.notify_all()
             if self._cf is None or self._state in ("new", "closed"):
@@ -629,7 +584,6 @@ class CrazyflieLink(DroneLink):
             cf.param.set_value("stabilizer.estimator", "2")
         conf = mod.crazyflie.log.LogConfig(name="resform", period_in_ms=self.log_period_ms)
         conf.add_variable("pm.vbat", "float")
-        conf.add_variable("stabilizer.yaw", "float")
         cf.log.add_config(conf)
         conf.data_received_cb.add_callback(self._on_log)
         conf.error_cb.add_callback(self._on_log_error)
@@ -654,21 +608,10 @@ class CrazyflieLink(DroneLink):
             vbat = data.get("pm.vbat")
             if vbat is not None:
                 self._vbat = float(vbat)
-            yaw = data.get("stabilizer.yaw")
-            if yaw is not None and math.isfinite(float(yaw)):
-                self._log_yaw = math.radians(float(yaw))
         self._first_log.set()
 
     def _on_log_error(self, logconf: Any, msg: str) -> None:
         logger.error("%s: log block error: %s", self.name, msg)
-
-    def _current_yaw(self) -> float | None:
-        """The runtime's yaw if fresh, else the Crazyflie's logged yaw (lock held or not)."""
-        if self._yaw is not None and self.clock() - self._yaw_t <= self.yaw_timeout:
-            return self._yaw
-        if self._log_yaw is not None and self.clock() - self._last_log <= self.alive_timeout:
-            return self._log_yaw
-        return None
 
     def _send_error(self, what: str, exc: Exception) -> None:
         self._send_errors += 1

@@ -1,8 +1,10 @@
 """A fake OptiTrack Motive NatNet server for tests and dry runs (unicast, default 127.0.0.1).
 
 :class:`FakeNatNetServer` speaks the NatNet wire protocol (3.x / 4.x encodings, selected by
-``natnet_version``) well enough for :class:`resform.deployment.mocap.NatNetPoseSource` and
-the ``natnet`` package's client:
+``natnet_version``) well enough for
+:class:`resform.deployment.natnet_source.NatNetPoseSource` and the ``natnet`` package's
+client (a test-side cross-check). It imports the wire format and the frames, never the
+client it tests:
 
 * command channel (one UDP socket, ``command_port``; 0 picks a free port): NAT_CONNECT is
   answered with NAT_SERVERINFO and registers the sender as a client; NAT_REQUEST_MODELDEF
@@ -43,7 +45,7 @@ from typing import Literal
 
 import numpy as np
 
-from resform.deployment.mocap import (
+from resform.deployment.natnet_wire import (
     DATASET_MARKERSET,
     DATASET_RIGIDBODY,
     HEADER,
@@ -59,6 +61,8 @@ from resform.deployment.mocap import (
     NAT_RESPONSE,
     NAT_SERVERINFO,
     NAT_UNRECOGNIZED_REQUEST,
+)
+from resform.deployment.pose import (
     AxisConvention,
     PoseProvider,
     axes_matrix,

@@ -20,13 +20,12 @@ by the runtime. The rules (``docs/flight.md``, "Safety"):
 The monitor decides at the tick on which the fault is observable, so the safe action leaves
 within one control period (33 ms at 30 Hz) of it; ``tests/test_flight.py`` checks < 200 ms.
 
-Pure helpers: :func:`clip_velocity`, :func:`inside_geofence`, :func:`world_to_body`,
-:func:`wrap_angle`.
+Pure helpers: :func:`clip_velocity`, :func:`inside_geofence` (the frame helpers
+``world_to_body`` and ``wrap_angle`` live in :mod:`resform.deployment.pose`).
 """
 
 from __future__ import annotations
 
-import math
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -42,8 +41,6 @@ __all__ = [
     "SafetyMonitor",
     "clip_velocity",
     "inside_geofence",
-    "world_to_body",
-    "wrap_angle",
 ]
 
 
@@ -64,28 +61,6 @@ def inside_geofence(p: np.ndarray, low: Sequence[float], high: Sequence[float]) 
     p = np.asarray(p, dtype=float)
     with np.errstate(invalid="ignore"):
         return np.all((p >= np.asarray(low)) & (p <= np.asarray(high)), axis=-1)
-
-
-def world_to_body(v_world: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """World ENU velocities ``[N, 3]`` -> FLU body velocities for headings ``yaw`` ``[N]``.
-
-    ``forward = cos(yaw) vx + sin(yaw) vy``, ``left = -sin(yaw) vx + cos(yaw) vy``,
-    ``up = vz`` (the Tello's rc is a level-frame command, so roll/pitch do not enter).
-    """
-    v = np.asarray(v_world, dtype=float)
-    c, s = np.cos(yaw), np.sin(yaw)
-    out = np.empty_like(v)
-    out[..., 0] = c * v[..., 0] + s * v[..., 1]
-    out[..., 1] = -s * v[..., 0] + c * v[..., 1]
-    out[..., 2] = v[..., 2]
-    return out
-
-
-def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
-    """Wrap an angle (rad) to [-pi, pi]."""
-    if isinstance(a, np.ndarray):
-        return np.remainder(a + np.pi, 2.0 * np.pi) - np.pi
-    return math.remainder(float(a), math.tau)
 
 
 # --------------------------------------------------------------------------------------------

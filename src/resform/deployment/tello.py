@@ -1,23 +1,15 @@
-"""DJI Tello / RoboMaster TT link over the Tello SDK 2.0 text protocol (UDP).
+"""DJI Tello / RoboMaster TT link: :class:`TelloLink`, one drone's :class:`DroneLink` over the
+Tello SDK 2.0 text protocol (:mod:`resform.deployment.tello_protocol`), through a socket pair
+shared by the swarm (:class:`~resform.deployment.tello_swarm.TelloSwarmSocket`).
 
-Routing
--------
-Every Tello listens for text commands on its own UDP port 8889 and answers to the address and
-port the command came from; it pushes a ``key:value;...`` state string at ~10 Hz to port 8890
-of the PC that sent it ``command``. With several drones on one network, the PC therefore sees
-all answers arriving from ``(drone_ip, 8889)`` and all state packets arriving on one local port.
-:class:`TelloSwarmSocket` owns one command socket (any local port) and one optional state socket
-(default local port 8890) for the whole swarm. A single receiver thread reads both and routes:
-
-* a command reply by its source ``(ip, port)`` into the queue of the :class:`TelloLink`
-  registered for that address (falling back to the source ip alone when exactly one link has
-  that ip); unknown sources are counted and dropped;
-* a state packet by its source ip into a "latest state" table.
-
-Why not djitellopy: it binds ``0.0.0.0:8889`` (and 8890) itself, so a fake drone on
-``127.0.0.x:8889`` cannot coexist with it on one host, its addresses and ports are not all
-configurable, and its reply handling has no protection against late replies. This module is a
-small own client with every address and port configurable, so tests run on loopback only.
+Frames
+------
+The runtime sends world-frame velocities with the drone's mocap heading
+(:meth:`TelloLink.send_velocity_world`); the Tello's ``rc`` is a level body-frame command, so
+the link rotates the world velocity into the FLU body frame with that heading
+(:func:`~resform.deployment.pose.world_to_body`) and converts to rc units
+(:func:`~resform.deployment.tello_protocol.velocity_to_rc`). The Tello holds its position with
+its own downward camera: the mocap pose (:meth:`TelloLink.send_mocap_pose`) is not used.
 
 Late replies
 ------------
@@ -40,14 +32,8 @@ catches that whenever the two commands answer differently (action vs. query).
 Malformed replies (non-UTF-8, empty, unprintable, unexpected text) never raise: they are
 counted in :attr:`TelloLink.malformed_replies`, logged, and treated as no answer.
 
-Velocity
---------
-``rc a b c d`` takes four unitless integers in -100..100: ``a`` roll (+right), ``b`` pitch
-(+forward), ``c`` throttle (+up), ``d`` yaw (+clockwise). It is not acknowledged and persists until
-the next ``rc``. DJI does not document how many m/s one rc unit is, so ``rc_gain`` (rc units per
-m/s) and ``yaw_gain`` (rc units per rad/s) are configuration values that must be calibrated on
-the real drone (e.g. fly a constant ``rc`` and measure the speed with motion capture).
-
+Keep-alive
+----------
 A Tello lands on its own after 15 s without any command. :class:`TelloLink` runs a small
 watchdog thread after :meth:`TelloLink.connect`: it re-sends the current ``rc`` when nothing was
 sent for ``keepalive_interval`` seconds, and sends ``rc 0 0 0 0`` (hover) when the runtime's last
@@ -58,51 +44,39 @@ leave the drone flying at its last velocity).
 from __future__ import annotations
 
 import contextlib
-import ipaddress
 import logging
 import math
 import queue
-import selectors
-import socket
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
-from types import TracebackType
-from typing import Any
+from collections.abc import Callable, Sequence
+
+import numpy as np
 
 from resform.deployment.links import DroneLink, LinkError
+from resform.deployment.pose import world_to_body
+from resform.deployment.tello_protocol import (
+    DEFAULT_RC_GAIN,
+    DEFAULT_YAW_GAIN,
+    ERROR_PREFIXES,
+    RETRY_SAFE,
+    TELLO_COMMAND_PORT,
+    TELLO_STATE_PORT,
+    Address,
+    StateSample,
+    decode_datagram,
+    is_percent,
+    normalise_ip,
+    to_rc,
+    velocity_to_rc,
+)
+from resform.deployment.tello_swarm import TelloSwarmSocket
 
-__all__ = [
-    "DEFAULT_RC_GAIN",
-    "DEFAULT_YAW_GAIN",
-    "TELLO_COMMAND_PORT",
-    "TELLO_STATE_PORT",
-    "StateSample",
-    "TelloError",
-    "TelloLink",
-    "TelloSwarmSocket",
-    "TelloTimeout",
-    "parse_state",
-    "velocity_to_rc",
-]
+__all__ = ["TelloError", "TelloLink", "TelloSwarmSocket", "TelloTimeout"]
 
 logger = logging.getLogger(__name__)
 
-TELLO_COMMAND_PORT = 8889
-TELLO_STATE_PORT = 8890
-RC_LIMIT = 100
-#: rc units per m/s. Placeholder (rc 100 ~ 1 m/s); undocumented by DJI, calibrate per drone.
-DEFAULT_RC_GAIN = 100.0
-#: rc units per rad/s. Placeholder (rc 100 ~ 100 deg/s); undocumented by DJI, calibrate.
-DEFAULT_YAW_GAIN = 100.0 / math.radians(100.0)
-
-_ERROR_PREFIXES = ("error", "unknown command", "out of range")
-_RETRY_SAFE = frozenset({"command", "land", "streamon", "streamoff", "keepalive"})
 _ABORT = b"\x00__resform_abort__"  # queue sentinel put by emergency(); never sent on the wire
-
-Address = tuple[str, int]
-StateValue = int | float | str
 
 
 class TelloError(LinkError):
@@ -117,328 +91,6 @@ class TelloError(LinkError):
 class TelloTimeout(TelloError, TimeoutError):
     """No valid reply arrived within the command timeout (after all retries)."""
 
-
-# --------------------------------------------------------------------------------------------
-# pure helpers
-# --------------------------------------------------------------------------------------------
-
-
-def _to_rc(value: float) -> int:
-    if not math.isfinite(value):
-        return 0
-    return int(max(-RC_LIMIT, min(RC_LIMIT, round(value))))
-
-
-def velocity_to_rc(
-    vx_forward: float,
-    vy_left: float,
-    vz_up: float,
-    yaw_rate: float,
-    rc_gain: float = DEFAULT_RC_GAIN,
-    yaw_gain: float = DEFAULT_YAW_GAIN,
-    vz_gain: float | None = None,
-) -> tuple[int, int, int, int]:
-    """Convert an FLU body velocity (m/s) and yaw rate (rad/s, +CCW) to ``rc a b c d``.
-
-    ``a = -vy_left * rc_gain`` (right positive), ``b = vx_forward * rc_gain``,
-    ``c = vz_up * vz_gain`` (``vz_gain`` defaults to ``rc_gain``), ``d = -yaw_rate * yaw_gain``
-    (clockwise positive). Each is rounded and clipped to [-100, 100]; a non-finite input maps
-    to 0 so a NaN from upstream turns into "hover on that axis" rather than an exception.
-    """
-    vzg = rc_gain if vz_gain is None else vz_gain
-    return (
-        _to_rc(-vy_left * rc_gain),
-        _to_rc(vx_forward * rc_gain),
-        _to_rc(vz_up * vzg),
-        _to_rc(-yaw_rate * yaw_gain),
-    )
-
-
-def _number(text: str) -> StateValue:
-    try:
-        return int(text)
-    except ValueError:
-        pass
-    try:
-        return float(text)
-    except ValueError:
-        return text
-
-
-def parse_state(text: str) -> dict[str, StateValue] | None:
-    """Parse a Tello state string ``"pitch:0;roll:0;...;bat:87;...;\\r\\n"``.
-
-    Values become ``int`` or ``float`` where possible, else stay strings (``mpry:0,0,0``).
-    Returns ``None`` for a malformed string (a segment without ``key:``, no pairs at all).
-    """
-    values: dict[str, StateValue] = {}
-    for segment in text.strip().split(";"):
-        segment = segment.strip()
-        if not segment:
-            continue
-        key, sep, value = segment.partition(":")
-        key = key.strip()
-        if not sep or not key or not key.isprintable():
-            return None
-        values[key] = _number(value.strip())
-    return values or None
-
-
-def _decode_datagram(raw: bytes) -> str | None:
-    """UTF-8 text of a datagram, stripped; ``None`` if undecodable, empty or unprintable."""
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError:
-        return None
-    text = text.strip()
-    if not text or not text.isprintable():
-        return None
-    return text
-
-
-def _is_percent(text: str) -> bool:
-    try:
-        return 0 <= int(text) <= 100
-    except ValueError:
-        return False
-
-
-def _normalise_ip(ip: str) -> str:
-    try:
-        return str(ipaddress.IPv4Address(ip))
-    except ValueError as exc:
-        raise ValueError(f"expected a dotted IPv4 address, got {ip!r}") from exc
-
-
-@dataclass(frozen=True)
-class StateSample:
-    """One parsed state packet and its arrival time (``time.monotonic()``)."""
-
-    time: float
-    values: dict[str, StateValue] = field(default_factory=dict)
-
-
-# --------------------------------------------------------------------------------------------
-# swarm socket
-# --------------------------------------------------------------------------------------------
-
-
-class TelloSwarmSocket:
-    """One UDP command socket (+ optional state socket) shared by many Tellos.
-
-    Parameters
-    ----------
-    local_address:
-        Local address to bind both sockets to (``"0.0.0.0"`` on the flight PC, ``"127.0.0.1"``
-        in tests).
-    command_port:
-        Local port of the command socket; 0 picks a free one (the Tellos answer to whatever
-        port the command came from).
-    state_port:
-        Local port the Tellos push state to (8890 on real drones; 0 picks a free one; ``None``
-        disables the state socket).
-    queue_size:
-        Capacity of each drone's reply queue; when full, the oldest reply is dropped.
-    """
-
-    def __init__(
-        self,
-        local_address: str = "0.0.0.0",
-        command_port: int = 0,
-        state_port: int | None = TELLO_STATE_PORT,
-        *,
-        queue_size: int = 64,
-        recv_size: int = 2048,
-    ) -> None:
-        self._recv_size = recv_size
-        self._queue_size = queue_size
-        self._lock = threading.Lock()
-        self._routes: dict[Address, queue.Queue[tuple[float, bytes]]] = {}
-        self._states: dict[str, StateSample] = {}
-        self._stop = threading.Event()
-        self._closed = False
-        #: datagrams on the command socket from an address no link registered
-        self.unrouted_datagrams = 0
-        #: state packets that could not be decoded or parsed
-        self.malformed_states = 0
-        #: state packets parsed successfully
-        self.state_packets = 0
-
-        self._cmd_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._state_sock: socket.socket | None = None
-        try:
-            self._cmd_sock.bind((local_address, command_port))
-            self._cmd_sock.setblocking(False)
-            if state_port is not None:
-                self._state_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                self._state_sock.bind((local_address, state_port))
-                self._state_sock.setblocking(False)
-        except OSError:
-            self._cmd_sock.close()
-            if self._state_sock is not None:
-                self._state_sock.close()
-            raise
-        self._selector = selectors.DefaultSelector()
-        self._selector.register(self._cmd_sock, selectors.EVENT_READ, "cmd")
-        if self._state_sock is not None:
-            self._selector.register(self._state_sock, selectors.EVENT_READ, "state")
-        self._thread = threading.Thread(
-            target=self._receive_loop, name="tello-swarm-rx", daemon=True
-        )
-        self._thread.start()
-        logger.info(
-            "tello swarm socket: commands on %s, state on %s",
-            self.command_address,
-            self.state_address,
-        )
-
-    # -- properties ---------------------------------------------------------------------------
-
-    @property
-    def command_address(self) -> Address:
-        """The bound local (ip, port) of the command socket."""
-        return self._cmd_sock.getsockname()
-
-    @property
-    def state_address(self) -> Address | None:
-        """The bound local (ip, port) of the state socket, ``None`` when disabled."""
-        return None if self._state_sock is None else self._state_sock.getsockname()
-
-    @property
-    def closed(self) -> bool:
-        return self._closed
-
-    # -- routing ------------------------------------------------------------------------------
-
-    def register(self, drone: Address) -> queue.Queue[tuple[float, bytes]]:
-        """Create the reply queue of the drone at ``drone = (ip, port)``.
-
-        Items are ``(arrival monotonic time, raw bytes)``. Raises ``ValueError`` if the address
-        is already registered.
-        """
-        drone = (_normalise_ip(drone[0]), int(drone[1]))
-        with self._lock:
-            if self._closed:
-                raise LinkError("swarm socket is closed")
-            if drone in self._routes:
-                raise ValueError(f"a link for {drone} is already registered")
-            q: queue.Queue[tuple[float, bytes]] = queue.Queue(maxsize=self._queue_size)
-            self._routes[drone] = q
-        return q
-
-    def unregister(self, drone: Address) -> None:
-        """Forget a drone's reply queue (idempotent)."""
-        with self._lock:
-            self._routes.pop((_normalise_ip(drone[0]), int(drone[1])), None)
-
-    def send(self, data: bytes, drone: Address) -> None:
-        """Send one datagram from the command socket; raises :class:`LinkError` on failure."""
-        if self._closed:
-            raise LinkError("swarm socket is closed")
-        try:
-            self._cmd_sock.sendto(data, drone)
-        except OSError as exc:  # includes BlockingIOError (send buffer full)
-            raise LinkError(f"sendto {drone} failed: {exc}") from exc
-
-    def state(self, ip: str) -> StateSample | None:
-        """Latest parsed state packet from ``ip``, or ``None`` if none arrived yet."""
-        with self._lock:
-            return self._states.get(ip)
-
-    def link(self, ip: str, port: int = TELLO_COMMAND_PORT, **kwargs: Any) -> TelloLink:
-        """A :class:`TelloLink` to ``ip:port`` that uses this socket (kwargs go to the link)."""
-        return TelloLink(ip, port, swarm=self, **kwargs)
-
-    # -- receiver -----------------------------------------------------------------------------
-
-    def _route(self, src: Address, data: bytes, now: float) -> None:
-        with self._lock:
-            q = self._routes.get(src)
-            if q is None:
-                same_ip = [a for a in self._routes if a[0] == src[0]]
-                if len(same_ip) == 1:
-                    q = self._routes[same_ip[0]]
-            if q is None:
-                self.unrouted_datagrams += 1
-        if q is None:
-            logger.debug("dropping datagram from unregistered %s: %r", src, data[:64])
-            return
-        while True:
-            try:
-                q.put_nowait((now, data))
-                return
-            except queue.Full:
-                with contextlib.suppress(queue.Empty):
-                    q.get_nowait()
-
-    def _handle_state(self, src: Address, data: bytes, now: float) -> None:
-        text = _decode_datagram(data)
-        values = None if text is None else parse_state(text)
-        with self._lock:
-            if values is None:
-                self.malformed_states += 1
-            else:
-                self.state_packets += 1
-                self._states[src[0]] = StateSample(now, values)
-        if values is None:
-            logger.debug("malformed state packet from %s: %r", src, data[:64])
-
-    def _receive_loop(self) -> None:
-        while not self._stop.is_set():
-            try:
-                events = self._selector.select(timeout=0.1)
-            except (OSError, ValueError):  # selector closed under us
-                break
-            for key, _ in events:
-                sock: socket.socket = key.fileobj  # type: ignore[assignment]
-                try:
-                    data, src = sock.recvfrom(self._recv_size)
-                except (BlockingIOError, InterruptedError):
-                    continue
-                except OSError as exc:  # e.g. ICMP errors; never fatal
-                    if self._stop.is_set():
-                        return
-                    logger.debug("recvfrom error on %s socket: %s", key.data, exc)
-                    continue
-                now = time.monotonic()
-                if key.data == "cmd":
-                    self._route(src, data, now)
-                else:
-                    self._handle_state(src, data, now)
-
-    # -- lifetime -----------------------------------------------------------------------------
-
-    def close(self) -> None:
-        """Stop the receiver thread and close the sockets (idempotent)."""
-        with self._lock:
-            if self._closed:
-                return
-            self._closed = True
-            self._routes.clear()
-        self._stop.set()
-        if threading.current_thread() is not self._thread:
-            self._thread.join(timeout=2.0)
-        self._selector.close()
-        self._cmd_sock.close()
-        if self._state_sock is not None:
-            self._state_sock.close()
-        logger.info("tello swarm socket closed")
-
-    def __enter__(self) -> TelloSwarmSocket:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
-
-
-# --------------------------------------------------------------------------------------------
-# one drone
-# --------------------------------------------------------------------------------------------
 
 
 class TelloLink(DroneLink):
@@ -493,7 +145,7 @@ class TelloLink(DroneLink):
         velocity_timeout: float | None = 0.5,
         name: str | None = None,
     ) -> None:
-        self.address: Address = (_normalise_ip(ip), int(port))
+        self.address: Address = (normalise_ip(ip), int(port))
         self.name = name or f"tello@{self.address[0]}:{self.address[1]}"
         self.rc_gain = float(rc_gain)
         self.yaw_gain = float(yaw_gain)
@@ -612,25 +264,27 @@ class TelloLink(DroneLink):
             with contextlib.suppress(queue.Full):
                 self._queue.put_nowait((now, _ABORT))
 
-    def send_velocity_body(
-        self, vx_forward: float, vy_left: float, vz_up: float, yaw_rate: float
-    ) -> None:
-        """FLU m/s and rad/s (+CCW) -> ``rc a b c d`` (see :func:`velocity_to_rc`)."""
-        a, b, c, d = velocity_to_rc(
-            vx_forward, vy_left, vz_up, yaw_rate, self.rc_gain, self.yaw_gain, self.vz_gain
-        )
-        self.send_rc(a, b, c, d)
+    def send_velocity_world(self, v_enu: Sequence[float], yaw_rate: float, yaw: float) -> None:
+        """World ENU m/s -> FLU body frame at heading ``yaw`` -> ``rc a b c d`` with the yaw
+        rate (rad/s, +CCW); see :func:`velocity_to_rc`. A non-finite value hovers that axis."""
+        body = world_to_body(np.asarray(v_enu, dtype=float)[None], np.array([yaw], dtype=float))
+        forward, left, up = (float(v) for v in body[0])
+        self.send_rc(*velocity_to_rc(forward, left, up, yaw_rate, self.rc_gain, self.yaw_gain,
+                                     self.vz_gain))
+
+    def send_mocap_pose(self, position: Sequence[float], yaw: float) -> None:
+        """Ignored: the Tello holds its position with its own downward camera."""
 
     def send_rc(self, a: int, b: int, c: int, d: int) -> None:
         """Send raw ``rc a b c d`` (clipped to [-100, 100]); counts as a velocity set-point."""
-        values = (_to_rc(a), _to_rc(b), _to_rc(c), _to_rc(d))
+        values = (to_rc(a), to_rc(b), to_rc(c), to_rc(d))
         with self._lock:
             if self._closed:
                 raise LinkError(f"{self.name} is closed")
             self._last_setpoint = time.monotonic()
             self._send_rc_locked(values)
 
-    def battery(self, query: bool = True) -> int | None:
+    def battery(self, query: bool) -> int | None:
         """Battery percent from a fresh state packet, else (if ``query``) from ``battery?``.
 
         Returns ``None`` when neither works; the query may block for up to
@@ -644,7 +298,7 @@ class TelloLink(DroneLink):
         if not query:
             return None
         try:
-            return int(self.command("battery?", expect=_is_percent))
+            return int(self.command("battery?", expect=is_percent))
         except LinkError as exc:
             logger.warning("%s: battery? failed: %s", self.name, exc)
             return None
@@ -708,7 +362,7 @@ class TelloLink(DroneLink):
             raise ValueError(f"not an acknowledged command: {text!r}")
         is_query = text.endswith("?")
         if retries is None:
-            retries = self.retries if (is_query or text in _RETRY_SAFE) else 0
+            retries = self.retries if (is_query or text in RETRY_SAFE) else 0
         timeout = self.command_timeout if timeout is None else float(timeout)
         if expect is None:
             expect = (lambda r: r.lower() != "ok") if is_query else (lambda r: r.lower() == "ok")
@@ -726,7 +380,7 @@ class TelloLink(DroneLink):
                     reply, received = self._await_reply(text, timeout, expect)
                     answered += received
                     if reply is not None:
-                        if reply.lower().startswith(_ERROR_PREFIXES):
+                        if reply.lower().startswith(ERROR_PREFIXES):
                             raise TelloError(f"{self.name}: {text!r} -> {reply!r}", reply)
                         return reply
                     with self._lock:
@@ -770,7 +424,7 @@ class TelloLink(DroneLink):
         logger.debug("%s -> 'rc %d %d %d %d' (t=%.3f)", self.name, *values, now)
 
     def _decode_reply(self, raw: bytes, arrived: float) -> str | None:
-        text = _decode_datagram(raw)
+        text = decode_datagram(raw)
         if text is None:
             with self._lock:
                 self.malformed_replies += 1
@@ -830,7 +484,7 @@ class TelloLink(DroneLink):
             reply = self._decode_reply(raw, arrived)
             if reply is None:
                 continue
-            if reply.lower().startswith(_ERROR_PREFIXES) or expect(reply):
+            if reply.lower().startswith(ERROR_PREFIXES) or expect(reply):
                 with self._lock:
                     self._last_reply = max(self._last_reply, arrived)
                 logger.info("%s <- %r for %r (t=%.3f)", self.name, reply, text, arrived)

@@ -1,0 +1,108 @@
+"""The flown policy: the exported actor (``resform export``) under onnxruntime, and how a
+policy name becomes an ``.onnx`` file without torch.
+
+:func:`resolve_policy_onnx` finds the file (a shipped policy's ``policy.onnx`` when it was
+exported from exactly its weights, else a cached export, which needs torch);
+:class:`OnnxPolicy` runs it, one batch of all followers per decision.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from resform.deployment.errors import FlightError
+
+__all__ = ["OnnxPolicy", "resolve_policy_onnx"]
+
+
+def _onnx_matches(path: Path, weights_sha256: str) -> bool:
+    """``path`` is an export of the weights with this SHA-256 (its metadata says so)."""
+    import onnx
+
+    try:
+        model = onnx.load(str(path), load_external_data=False)
+    except Exception:  # noqa: BLE001 - a corrupt side file is simply not a match
+        return False
+    meta = {p.key: p.value for p in model.metadata_props}
+    return meta.get("weights_sha256") == weights_sha256
+
+
+def resolve_policy_onnx(source: str | Path, cache_dir: str | Path | None = None) -> Path:
+    """An ``.onnx`` file for ``source``: the file itself; the ``policy.onnx`` beside the
+    weights of a shipped name / policy directory / run when it was exported from exactly
+    those weights (the shipped policies carry one, so flying them needs no torch); else an
+    export (needs torch), cached by the weights' SHA-256 under ``cache_dir`` (default
+    ``$XDG_CACHE_HOME/resform/onnx`` or ``~/.cache/resform/onnx``)."""
+    from resform.learning.locate import file_sha256, resolve_policy_file
+
+    src = Path(str(source)).expanduser()
+    if src.suffix == ".onnx":
+        if not src.is_file():
+            raise FlightError(f"policy '{source}': no such .onnx file")
+        return src
+    try:
+        weights = resolve_policy_file(str(source))
+    except RuntimeError as exc:  # CheckpointError
+        raise FlightError(f"policy '{source}': {exc}") from exc
+    sha = file_sha256(weights)
+    beside = weights.parent / "policy.onnx"
+    if beside.is_file() and _onnx_matches(beside, sha):
+        return beside
+    if cache_dir is None:
+        base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+        cache_dir = Path(base) / "resform" / "onnx"
+    cache = Path(cache_dir).expanduser()
+    out = cache / f"{Path(str(source)).name or 'policy'}-{sha[:16]}.onnx"
+    if out.is_file():
+        return out
+    try:
+        from resform.deployment.export import export_onnx
+    except ImportError as exc:
+        raise FlightError(
+            f"policy '{source}' has no policy.onnx exported from its weights, and exporting "
+            f"one needs torch ({exc}); run 'resform export --policy {source} --out FILE' "
+            "where torch is installed and fly with policy.source = FILE") from exc
+
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = cache / f".{out.name}.{os.getpid()}.tmp.onnx"
+    export_onnx(weights.parent, tmp)
+    os.replace(tmp, out)
+    return out
+
+
+class OnnxPolicy:
+    """The exported actor under onnxruntime (single-threaded by default): ``(self_obs [B, 10],
+    nbr_obs [B, n_max, 6], nbr_mask [B, n_max]) -> action [B, 4]`` in [-1, 1]."""
+
+    def __init__(self, path: str | Path, threads: int = 1) -> None:
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.log_severity_level = 3
+        self.path = Path(path)
+        self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        self.metadata: dict[str, str] = dict(self.session.get_modelmeta().custom_metadata_map)
+        inputs = {i.name: i for i in self.session.get_inputs()}
+        missing = {"self_obs", "nbr_obs", "nbr_mask"} - set(inputs)
+        if missing:
+            raise FlightError(f"{path}: not a resform policy ONNX (inputs {sorted(inputs)})")
+        shape_n = inputs["nbr_obs"].shape[1]
+        self.n_max = int(self.metadata.get("n_max", shape_n if isinstance(shape_n, int) else 6))
+        self.v_max = float(self.metadata.get("v_max", "3.0"))
+        self.yaw_rate_max = float(self.metadata.get("yaw_rate_max", "1.5"))
+        self.decision_period = int(self.metadata.get("decision_period", "1"))
+        self.output = self.session.get_outputs()[0].name
+
+    def __call__(self, self_obs: np.ndarray, nbr_obs: np.ndarray,
+                 nbr_mask: np.ndarray) -> np.ndarray:
+        return self.session.run([self.output], {
+            "self_obs": np.ascontiguousarray(self_obs, dtype=np.float32),
+            "nbr_obs": np.ascontiguousarray(nbr_obs, dtype=np.float32),
+            "nbr_mask": np.ascontiguousarray(nbr_mask, dtype=bool)})[0]
