@@ -19,8 +19,9 @@ times ``t`` are ``time.monotonic()`` seconds on the flight computer; ``mt`` is m
 * ``tick`` (every control tick): ``t``, ``phase``, ``mt``; per drone (lists of N, leader
   first): ``pos`` [x, y, z] (ENU m, last received), ``yaw`` (rad), ``fresh`` (the pose was
   usable this tick), ``vel`` (estimated velocity, m/s), ``cmd`` (world velocity command,
-  m/s, after the limits), ``body`` (FLU command sent: forward, left, up m/s and yaw rate
-  rad/s; null when nothing was sent), ``mode`` (fly | hold | none), ``status``; per follower
+  m/s, after the limits), ``body`` (the command in the FLU body frame at the mocap
+  heading, what a Tello's rc is made of: forward, left, up m/s and yaw rate rad/s; null
+  when nothing was sent), ``mode`` (fly | hold | none), ``status``; per follower
   (lists of F): ``link_up`` (leader link up), ``attacked`` (jammed by a virtual attacker),
   ``err`` (formation error ``||p_i - p_1 - p*_1i||``, m); ``ref``: the leader's reference
   position (mission only).
