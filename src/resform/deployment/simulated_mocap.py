@@ -87,19 +87,6 @@ class SimulatedPoseSource(PoseSource):
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
-    def add_fault(self, fault: Fault) -> None:
-        with self._lock:
-            self._faults.append(fault)
-
-    def clear_faults(self) -> None:
-        with self._lock:
-            self._faults.clear()
-
-    @property
-    def elapsed(self) -> float:
-        """Seconds since start (or the first sample); 0 before."""
-        return 0.0 if self._t0 is None else self._clock() - self._t0
-
     def start(self) -> None:
         if self._thread is not None:
             return
