@@ -1,10 +1,13 @@
 """The ``resform fly --config flight.toml`` file: one real (or fake) formation flight.
 
 :func:`load_flight_config` reads a TOML file (or a shipped config by name, e.g.
-``paper_flight``) and :func:`validate_flight_dict` checks every field; a bad field raises
-:class:`FlightConfigError` ``flight config field 'PATH': REASON``. Every field and its
-default is listed in ``docs/flight.md``; ``deployment/scenarios/paper_flight.toml`` is the
-annotated example (the paper's five-Tello flight, section IV.E).
+``paper_flight``) and :func:`validate_flight_dict` checks every field with the rules that
+scenario files use too (:mod:`resform.simulation.schema`: bounded finite numbers, the
+trajectory tables, attackers, formation slots at least the collision distance apart); a bad
+field raises :class:`FlightConfigError` ``FILE: flight config field 'PATH': REASON``.
+Every field and its default is listed in ``docs/flight.md``;
+``deployment/scenarios/paper_flight.toml`` is the annotated example (the paper's five-Tello
+flight, section IV.E).
 
 All positions are ENU world-frame metres (x east, y north, z up), as the motion-capture
 source delivers them after its axis conversion; times in seconds, speeds in m/s.

@@ -3,7 +3,10 @@
 ``resform reproduce --out DIR`` evaluates every controller of the paper's Table II on the
 seven missions, writes the table (ours beside the paper's) and all the paper's figures,
 including the training reward curves drawn from the training logs that ship with each
-policy (mean +- std over seeds), and checks the GAT targets of the project.
+policy (mean +- std over seeds), and checks the GAT targets of the project. A NaN or
+infinite metric stops it with :class:`~resform.evaluation.rollout.MetricError` (raised by
+:func:`~resform.evaluation.table.evaluate_grid` as soon as the pair is evaluated) before any
+file is written.
 """
 
 from __future__ import annotations

@@ -2,9 +2,13 @@
 
 A scenario holds the formation (any number of followers), the leader's trajectory,
 zero or more DoS attackers, ranges, time step, episode length, spawn regions, the
-neighbour-buffer size and the seed. :func:`load_scenario` validates every field and
-raises :class:`ScenarioError` naming the field and the reason; nothing is silently
-defaulted except the fields documented as optional in ``docs/scenarios.md``.
+neighbour-buffer size and the seed. :func:`load_scenario` validates every field with the
+rules flight configs share (:mod:`resform.simulation.schema`) and raises
+:class:`ScenarioError` ``FILE: scenario field 'PATH': REASON``; nothing is silently
+defaulted except the fields documented as optional in ``docs/scenarios.md``. A valid file
+cannot make a metric NaN or infinite: numbers are finite and bounded, durations and ranges
+positive, the formation non-empty and its slots (the leader's included) at least the
+collision distance apart.
 
 All positions are in the ENU world frame (x east, y north, z up), metres.
 """

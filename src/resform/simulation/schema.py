@@ -62,8 +62,7 @@ class FieldError(ValueError):
 def invalid(reason: str, at: str = "") -> PydanticCustomError:
     """A custom error for a validator to raise; ``at`` is appended to the field's path
     (``"[2]"``, ``".high"``)."""
-    return PydanticCustomError("invalid", reason.replace("{", "(").replace("}", ")"),
-                               {"at": at})
+    return PydanticCustomError("invalid", reason, {"at": at})
 
 
 # --------------------------------------------------------------------------- values
