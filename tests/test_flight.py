@@ -153,7 +153,7 @@ class Rig:
             self.server = FakeNatNetServer(self.providers, rate_hz=120.0).start()
             self.raw["mocap"] = {"kind": "natnet", "server": "127.0.0.1",
                                  "command_port": self.server.port, "local_address": "127.0.0.1",
-                                 "backend": "builtin", "axes": "yup", "connect_timeout": 2.0}
+                                 "axes": "yup", "connect_timeout": 2.0}
         else:
             self.source = SimulatedPoseSource(self.providers, rate_hz=120.0)
             self.raw["mocap"] = {"kind": "simulated"}

@@ -173,7 +173,6 @@ class MocapConfig:
     local_address: str = "127.0.0.1"
     axes: str = "yup"
     scale: float = 1.0
-    backend: str = "auto"
     rate_hz: float = 120.0
     connect_timeout: float = 3.0
     position_noise_std: float = 0.0
@@ -317,7 +316,6 @@ class _Mocap(Table):
     local_address: schema.IPv4 = UNSET
     axes: Literal["yup", "zup"] = UNSET
     scale: schema.Positive = UNSET
-    backend: Literal["auto", "natnet", "builtin"] = UNSET
     rate_hz: Annotated[schema.Positive, Field(le=1000.0)] = UNSET
     connect_timeout: schema.Positive = UNSET
     position_noise_std: schema.NonNegative = UNSET

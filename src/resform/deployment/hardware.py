@@ -35,10 +35,7 @@ def make_pose_source(cfg: FlightConfig,
     if m.kind == "natnet":
         from resform.deployment.natnet_source import NatNetPoseSource
 
-        # one NatNet client in the runtime, the built-in one (natnet_source says why)
-        if getattr(m, "backend", "builtin") == "natnet":
-            logger.warning("mocap.backend = 'natnet' is ignored: the built-in NatNet client "
-                           "is used")
+        # one NatNet client in the runtime, the built-in one (docs/flight.md says why)
         ids = [d.rigid_body_id for d in cfg.drones]
         bodies = ({d.rigid_body: d.rigid_body_id for d in cfg.drones}
                   if all(i is not None for i in ids) else None)
