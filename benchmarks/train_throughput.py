@@ -16,7 +16,6 @@ import json
 import os
 import sys
 import time
-from dataclasses import replace
 
 import torch
 
@@ -33,7 +32,7 @@ def main() -> int:
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    cfg = replace(shipped_configs()["gat"], encoder=args.encoder, total_steps=3_000_000)
+    cfg = shipped_configs()["gat"].replace(encoder=args.encoder, total_steps=3_000_000)
     tr = build_trainer(cfg)
     t_roll = t_upd = 0.0
     t0 = time.perf_counter()
