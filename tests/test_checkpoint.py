@@ -53,6 +53,7 @@ def tiny(tmp_path):
 def _ppo_cfg(scenario: str, steps: int, **extra) -> PPOConfig:
     # update = 2 envs x 3 followers x 16 steps = 96 agent-steps
     return PPOConfig(scenario=scenario, encoder="gat", total_steps=steps, n_envs=2, horizon=16,
+                     sim="eager",
                      batch_size=32, epochs=2, hidden=32, checkpoints=3, seed=3, **extra)
 
 
@@ -98,7 +99,8 @@ def test_exact_resume_with_the_link_estimator(tiny, tmp_path):
 
 
 def test_exact_resume_sac(tiny, tmp_path):
-    cfg = {"scenario": tiny, "n_envs": 2, "batch_size": 16, "buffer_size": 64, "hidden": 16,
+    cfg = {"scenario": tiny, "n_envs": 2, "sim": "eager", "batch_size": 16, "buffer_size": 64,
+           "hidden": 16,
            "warmup_steps": 12, "steps_per_update": 4.0, "checkpoints": 2, "log_every": 2}
     train_sac(SACConfig(total_steps=6 * 10, **cfg), tmp_path / "full", progress=False)
     train_sac(SACConfig(total_steps=6 * 10, **cfg), tmp_path / "part", stop_after=30,
@@ -151,6 +153,7 @@ def test_sigkill_leaves_no_corrupt_checkpoint(tiny, tmp_path):
         "from resform.learning.config import PPOConfig\n"
         "from resform.learning.ppo import train_ppo\n"
         f"cfg = PPOConfig(scenario={tiny!r}, total_steps=96 * 400, n_envs=2, horizon=16, "
+        "sim='eager', "
         "batch_size=32, epochs=1, hidden=32, checkpoints=400)\n"
         f"train_ppo(cfg, {str(run)!r}, progress=False)\n"
     )

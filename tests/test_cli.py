@@ -43,6 +43,7 @@ def test_train_and_resume_via_cli(tmp_path):
     scen.write_text(TINY)
     run = tmp_path / "run"
     common = ["--set", "n_envs=2", "--set", "horizon=8", "--set", "batch_size=16",
+              "--set", "sim=eager",
               "--set", "hidden=16", "--quiet"]
     assert main(["train", "--algo", "ppo", "--encoder", "mlp", "--steps", "192", "--seed", "2",
                  "--scenario", str(scen), "--out", str(run), "--stop-after", "96", *common]) == 0

@@ -81,7 +81,8 @@ def test_pre_lean_runs_are_upgraded_and_nothing_is_lost(tmp_path):
     run.mkdir()
     (run / "config.json").write_text(json.dumps(old))
     assert up.main([str(run)]) == 0
-    assert load_run_config(run) == PPOConfig(encoder="flatten")
+    # fields added since (sim, stagger) take the values of the code that wrote the run
+    assert load_run_config(run) == PPOConfig(encoder="flatten", sim="eager", stagger=False)
     assert json.loads((run / "config.json.pre-lean").read_text()) == old
     used = tmp_path / "used"
     used.mkdir()
@@ -101,13 +102,17 @@ def test_shipped_runs_configs_load_as_the_shipped_recipe():
         meta = json.loads((shipped_dir() / name / "meta.json").read_text())
         for run in meta["runs"]:
             got = saved_config_from_dict(run["config"])
-            assert got == want.replace(seed=run["seed"]), name
+            # the rollout's layout (envs x horizon, simulator, staggering) may differ from
+            # today's defaults when the weights predate them; everything else is the recipe
+            layout = {k: getattr(want, k) for k in ("n_envs", "horizon", "sim", "stagger")
+                      if k in type(want).model_fields}
+            assert got.replace(**layout) == want.replace(seed=run["seed"]), name
 
 
 def test_saved_config_names_its_trainer(tmp_path):
     assert saved_config_from_dict(config_to_dict(SACConfig())) == SACConfig()
-    assert saved_config_from_dict({"tau": 0.01}) == SACConfig(tau=0.01)  # before algo
-    assert saved_config_from_dict({}) == PPOConfig()
+    assert saved_config_from_dict({"tau": 0.01}) == SACConfig(tau=0.01, sim="eager")
+    assert saved_config_from_dict({}) == PPOConfig(sim="eager", stagger=False)
     with pytest.raises(ConfigError, match="algo"):
         saved_config_from_dict({"algo": "dqn"})
     (tmp_path / "config.json").write_text(json.dumps({"algo": "sac", "encoder": "gatt"}))

@@ -184,7 +184,8 @@ def test_link_estimate_loss_by_hand():
     hook = net.encoder.w_q.register_forward_hook(lambda m, args, out: seen.append(args[0]))
     net.link_estimate_loss(true_self, nbr, mask)
     hook.remove()
-    assert torch.equal(seen[0][:, 3:], torch.zeros(3, 7))
+    assert seen[0].shape[0] == 2  # training mode: only the rows with a neighbour
+    assert torch.equal(seen[0][:, 3:], torch.zeros(2, 7))
     # the concat actor has no readout to train
     with pytest.raises(ValueError, match="estimate"):
         EncodedMLP("gat", 3, 4, normalize=False).link_estimate_loss(true_self, nbr, mask)
@@ -277,3 +278,37 @@ def test_weights_saved_with_the_old_readout_name_load():
     other = Actor("gat", 3, normalize=False, fuse="estimate")
     other.load_state_dict(old)
     assert all(torch.equal(v, act.state_dict()[k]) for k, v in other.state_dict().items())
+
+
+@pytest.mark.parametrize("encoder, fuse", [("gat", "estimate"), ("gat", "concat"),
+                                           ("entity", "estimate"), ("flatten", "concat")])
+def test_training_mode_skips_rows_without_neighbours_exactly(encoder, fuse):
+    """In training mode the encoder runs only on rows with a neighbour; the outputs and
+    the gradients equal the evaluation mode's dense pass. A batch with no neighbour at all
+    still gives every encoder parameter a (zero) gradient, as the dense pass does."""
+    from resform.learning.networks import Actor
+
+    torch.manual_seed(0)
+    act = Actor(encoder, 4, hidden=32, normalize=False, fuse=fuse)
+    so = torch.randn(2, 5, 10)
+    so[..., 9] = (torch.rand(2, 5) < 0.5).float()
+    nb = torch.randn(2, 5, 4, 6)
+    mask = torch.rand(2, 5, 4) < 0.5
+    mask[so[..., 9] == 1] = False  # the dual mode: no neighbour rows with the link up
+    grads = {}
+    for mode in ("eval", "train"):
+        getattr(act, mode)()
+        act.zero_grad()
+        out = act(so, nb, mask)
+        (out * torch.arange(4.0)).sum().backward()
+        grads[mode] = (out.detach(), {k: p.grad.clone() for k, p in act.named_parameters()
+                                      if p.grad is not None})
+    torch.testing.assert_close(grads["train"][0], grads["eval"][0])
+    assert grads["train"][1].keys() == grads["eval"][1].keys()
+    for k, g in grads["eval"][1].items():
+        torch.testing.assert_close(grads["train"][1][k], g, msg=k)
+    act.train()
+    act.zero_grad()
+    act(so, nb, torch.zeros_like(mask)).sum().backward()
+    for k, p in act.net.encoder.named_parameters():
+        assert p.grad is not None and not p.grad.any(), k

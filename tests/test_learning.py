@@ -28,7 +28,7 @@ def test_ppo_gat_learns_to_close_the_formation(tmp_path):
     path = tmp_path / "easy.toml"
     path.write_text(EASY)
     # Small, fast settings (not the paper's) so the test fits CI: ~10 s on 2 cores.
-    cfg = PPOConfig(scenario=str(path), encoder="gat", total_steps=24_000, n_envs=16,
+    cfg = PPOConfig(scenario=str(path), encoder="gat", total_steps=24_000, n_envs=16, sim="eager",
                     horizon=50, batch_size=200, epochs=8, lr=1e-3, hidden=64, seed=0,
                     checkpoints=1, entropy_beta=0.0)
     torch.manual_seed(0)

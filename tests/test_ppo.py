@@ -64,7 +64,8 @@ def test_auxiliary_link_loss_trains_the_readout():
     from resform.learning.config import PPOConfig
     from resform.learning.ppo import build_trainer
 
-    cfg = PPOConfig(scenario="circle", total_steps=20_000, n_envs=4, horizon=8, batch_size=64,
+    cfg = PPOConfig(scenario="circle", sim="eager", total_steps=20_000,
+                    n_envs=4, horizon=8, batch_size=64,
                     fuse="estimate", aux_coef=1.0)
     tr = build_trainer(cfg)
     buf = tr.collect()
@@ -104,7 +105,8 @@ def test_std_cap_is_what_the_rollout_samples_with():
     from resform.learning.config import PPOConfig
     from resform.learning.ppo import build_trainer, gaussian_log_prob
 
-    cfg = PPOConfig(scenario="circle", total_steps=20_000, n_envs=2, horizon=8, batch_size=32,
+    cfg = PPOConfig(scenario="circle", sim="eager", total_steps=20_000,
+                    n_envs=2, horizon=8, batch_size=32,
                     std_final=0.05, normalize=False)  # the mean does not move after collect
     tr = build_trainer(cfg)
     tr.update = tr.n_updates - 1  # the last iteration: cap near std_final
@@ -126,7 +128,8 @@ def test_std_cap_keeps_the_ppo_ratio_at_one():
     from resform.learning.config import PPOConfig
     from resform.learning.ppo import build_trainer, gaussian_entropy
 
-    cfg = PPOConfig(scenario="circle", total_steps=20_000, n_envs=2, horizon=8, batch_size=32,
+    cfg = PPOConfig(scenario="circle", sim="eager", total_steps=20_000,
+                    n_envs=2, horizon=8, batch_size=32,
                     epochs=1, lr=0.0, lr_schedule="constant", std_final=0.05,
                     normalize=False)
     tr = build_trainer(cfg)

@@ -64,9 +64,17 @@ class PPOConfig(_Config):
                           "sigmoid) | entity | flatten (attention-free; alias mlp)")
     total_steps: int = _f(3_000_000, "agent-steps (follower decisions) to train for", ge=0)
     seed: int = _f(0, "seed of the network init, the simulator and the action sampling", ge=0)
-    n_envs: int = _f(16, "parallel environments (each with F followers) (ours)", ge=1)
-    horizon: int = _f(128, "time horizon: decisions per env per rollout; the trace is cut "
-                      "and bootstrapped with V(next) there", ge=1)
+    n_envs: int = _f(32, "parallel environments (each with F followers) (ours); "
+                     "n_envs x F x horizon agent-steps make one update's buffer", ge=1)
+    horizon: int = _f(64, "time horizon: decisions per env per rollout; the trace is cut "
+                      "and bootstrapped with V(next) there (the paper's 128 with 16 envs; "
+                      "docs/design.md)", ge=1)
+    sim: Literal["auto", "compiled", "eager"] = _f(
+        "auto", "the rollout's simulator step: compiled (torch.compile, fast) | eager (the "
+        "reference) | auto (compiled, eager with a warning where compiling fails)")
+    stagger: bool = _f(True, "spread the environments over the episode's phases: each "
+                       "env's first episode ends at a random decision (ours; off: all envs "
+                       "run in step, as with the paper's settings)")
     decision_period: int = _f(5, "simulator steps each action is held (ML-Agents' "
                               "DecisionRequester default 5: 10 Hz decisions at dt = 0.02)",
                               ge=1)
@@ -128,6 +136,8 @@ class SACConfig(_Config):
     total_steps: int = _f(3_000_000, "agent-steps to train for", ge=0)
     seed: int = _f(0, "seed", ge=0)
     n_envs: int = _f(16, "parallel environments (ours)", ge=1)
+    sim: Literal["auto", "compiled", "eager"] = _f(
+        "auto", "the simulator step: compiled | eager (the reference) | auto (as PPO)")
     decision_period: int = _f(5, "simulator steps each action is held (as PPO)", ge=1)
     batch_size: int = _f(1024, "minibatch size", ge=1)
     buffer_size: int = _f(10240, "replay size (agent-steps): the Table's buffer size; its "
@@ -181,16 +191,23 @@ def config_from_dict(cls: type[_Config], d: dict) -> Any:
         raise ConfigError("; ".join(_describe(e) for e in exc.errors())) from None
 
 
+#: Fields added after runs were saved without them, each with the value that reproduces
+#: what the code that wrote such a run did (a run resumes as it started).
+ADDED_LATER: dict[str, dict[str, Any]] = {"ppo": {"sim": "eager", "stagger": False},
+                                          "sac": {"sim": "eager"}}
+
+
 def saved_config_from_dict(d: dict) -> TrainConfig:
     """A run's ``config.json``: the trainer named by its ``algo`` (configs written before
-    ``algo`` was recorded: SAC when it has ``tau``)."""
+    ``algo`` was recorded: SAC when it has ``tau``); a field it lacks because it was added
+    later takes the value of :data:`ADDED_LATER`, not today's default."""
     if not isinstance(d, dict):
         raise ConfigError(f"config.json: expected a table of fields, got {type(d).__name__}")
     algo = d.get("algo", "sac" if "tau" in d else "ppo")
     if algo not in CONFIGS:
         raise ConfigError(f"config field 'algo': must be one of {', '.join(CONFIGS)}, "
                           f"got {algo!r}")
-    return config_from_dict(CONFIGS[algo], {**d, "algo": algo})
+    return config_from_dict(CONFIGS[algo], {**ADDED_LATER[algo], **d, "algo": algo})
 
 
 def config_to_dict(cfg: _Config) -> dict:

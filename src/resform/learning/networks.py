@@ -129,7 +129,28 @@ class EncodedMLP(nn.Module):
 
     def _encode(self, self_obs: torch.Tensor, nbr: torch.Tensor,
                 mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The encoder output and what the link readout reads (see ``fuse``)."""
+        """The encoder output and what the link readout reads (see ``fuse``).
+
+        In training mode the encoder runs only on the rows that have a neighbour: every
+        encoder gives exactly zero on a row with none, and in the dual-mode observation
+        (link up: no neighbour rows) that is about 98 % of the training rows. Evaluation
+        mode (``.eval()``, what evaluation, flight and ONNX export use) runs it on every row
+        with static shapes; both give the same values (``tests/test_gat.py``)."""
+        if not self.training:
+            return self._encode_rows(self_obs, nbr, mask)
+        lead = mask.shape[:-1]
+        so = self_obs.reshape(-1, self_obs.shape[-1])
+        nb = nbr.reshape(-1, *nbr.shape[-2:])
+        mk = mask.reshape(-1, mask.shape[-1])
+        rows = mk.any(dim=-1).nonzero().squeeze(-1)
+        enc_r, feat_r = self._encode_rows(so[rows], nb[rows], mk[rows])
+        enc = enc_r.new_zeros(mk.shape[0], enc_r.shape[-1]).index_copy(0, rows, enc_r)
+        feat = (enc if feat_r is enc_r else
+                feat_r.new_zeros(mk.shape[0], feat_r.shape[-1]).index_copy(0, rows, feat_r))
+        return enc.reshape(*lead, -1), feat.reshape(*lead, -1)
+
+    def _encode_rows(self, self_obs: torch.Tensor, nbr: torch.Tensor,
+                     mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.fuse == "estimate" and hasattr(self.encoder, "forward_with_aggregate"):
             return self.encoder.forward_with_aggregate(self_obs, nbr, mask)
         enc = self.encoder(self_obs, nbr, mask)

@@ -69,7 +69,14 @@ from resform.learning.runs import (
     write_checkpoint,
     write_final,
 )
-from resform.simulation.core import SimParams, StepOutput, link_truth, reset, step
+from resform.simulation.core import (
+    SimParams,
+    StepOutput,
+    link_truth,
+    make_step_fn,
+    reset,
+    reset_where,
+)
 from resform.simulation.observation import PolicyObservation
 from resform.simulation.scenario import load_scenario
 
@@ -175,12 +182,14 @@ class Trainer:
     opt: torch.optim.Adam
     sim_gen: torch.Generator
     sample_gen: torch.Generator
+    step_fn: Callable  # the simulator step of cfg.sim (make_step_fn)
     out: StepOutput | None = None
     update: int = 0
     ep_return: torch.Tensor | None = None  # [B, F] running sums of reward
     ep_error: torch.Tensor | None = None  # [B, F] running sums of formation error
     ep_attacked: torch.Tensor | None = None
-    ep_len: int = 0
+    ep_len: torch.Tensor | None = None  # [B] simulator steps of each env's episode so far
+    ep_limit: torch.Tensor | None = None  # [B] the step at which each env's episode ends
     last_episode: dict | None = None
 
     @property
@@ -210,19 +219,47 @@ class Trainer:
     # -- environment -----------------------------------------------------------------
 
     def _reset_envs(self) -> None:
-        self.out = reset(self.params, self.cfg.n_envs, self.sim_gen)
-        B, F = self.cfg.n_envs, self.n_followers
+        """Spawn every environment. With ``stagger`` each one's first episode ends at a
+        random decision (a time limit, bootstrapped as any), so that afterwards the
+        environments are spread over the episode's phases instead of all at the same step:
+        a rollout of ``horizon`` decisions then holds every phase, not one slice of it."""
+        cfg = self.cfg
+        self.out = reset(self.params, cfg.n_envs, self.sim_gen)
+        B, F = cfg.n_envs, self.n_followers
         self.ep_return = torch.zeros(B, F)
         self.ep_error = torch.zeros(B, F)
         self.ep_attacked = torch.zeros(B, F)
-        self.ep_len = 0
+        self.ep_len = torch.zeros(B, dtype=torch.long)
+        T = self.params.scenario.episode_steps
+        self.ep_limit = torch.full((B,), T, dtype=torch.long)
+        if cfg.stagger:
+            dp = cfg.decision_period
+            decisions = torch.randint(1, -(-T // dp) + 1, (B,), generator=self.sim_gen)
+            self.ep_limit = torch.clamp(decisions * dp, max=T)
+
+    def _end_episodes(self, done: torch.Tensor) -> None:
+        """Log the finished episodes of the envs ``done`` ``[B]`` and re-spawn those envs."""
+        n = self.ep_len[done].unsqueeze(-1).to(self.ep_error.dtype)  # [k, 1]
+        self.last_episode = {
+            "episode_return": float(self.ep_return[done].mean()),
+            "episode_formation_error": float((self.ep_error[done] / n).mean()),
+            "episode_attacked_fraction": float((self.ep_attacked[done] / n).mean()),
+        }
+        self.out = reset_where(self.params, self.out, done, self.sim_gen)
+        for acc in (self.ep_return, self.ep_error, self.ep_attacked):
+            acc[done] = 0.0
+        self.ep_len[done] = 0
+        self.ep_limit[done] = self.params.scenario.episode_steps
 
     def _values(self, obs: PolicyObservation) -> torch.Tensor:
         return self.critic(obs.self_obs, obs.nbr_obs, obs.nbr_mask)
 
     @torch.no_grad()
     def collect(self) -> dict[str, torch.Tensor]:
-        """One rollout of ``horizon`` steps; tensors ``[H, B*F, ...]``."""
+        """One rollout of ``horizon`` decisions of every env; tensors ``[H, B*F, ...]``.
+
+        The networks run under ``torch.inference_mode`` (no autograd bookkeeping); the
+        simulator steps through ``self.step_fn`` (the compiled step by default)."""
         cfg = self.cfg
         if self.out is None:
             self._reset_envs()
@@ -247,11 +284,13 @@ class Trainer:
             buf["aux_mask"] = torch.zeros_like(buf["nbr_mask"])
         log_std = self.exploration_log_std()
         std = log_std.exp()
-        value = self._values(self.out.obs)
+        with torch.inference_mode():
+            value = self._values(self.out.obs)
         dp = cfg.decision_period
         for t in range(H):
             obs = self.out.obs
-            mean = self.actor(obs.self_obs, obs.nbr_obs, obs.nbr_mask)
+            with torch.inference_mode():
+                mean = self.actor(obs.self_obs, obs.nbr_obs, obs.nbr_mask)
             eps = torch.randn(mean.shape, generator=self.sample_gen)
             action = mean + std * eps
             buf["self_obs"][t] = obs.self_obs.reshape(n, -1)
@@ -269,7 +308,7 @@ class Trainer:
             # DecisionRequester); the rewards in between add up to this decision's reward.
             r_sum = torch.zeros(B, F)
             for _ in range(dp):
-                self.out = step(self.params, self.out.state, action)
+                self.out = self.step_fn(self.params, self.out.state, action)
                 r = self.out.reward
                 err = self.out.metrics["formation_error"]
                 r_sum += r
@@ -278,20 +317,21 @@ class Trainer:
                 self.ep_error += err
                 self.ep_attacked += self.out.metrics["attacked"].float()
                 self.ep_len += 1
-                if bool(self.out.done.any()):
+                done = self.out.done | (self.ep_len >= self.ep_limit)
+                if bool(done.any()):  # a time limit ends this decision early
                     break
             buf["reward"][t] = r_sum.reshape(n)
-            next_value = self._values(self.out.obs)  # V of the observation after decision t
-            buf["next_value"][t] = next_value.reshape(n)
-            if bool(self.out.done.any()):  # fixed-length episodes end together
-                buf["cut"][t] = True
-                self.last_episode = {
-                    "episode_return": float(self.ep_return.mean()),
-                    "episode_formation_error": float((self.ep_error / self.ep_len).mean()),
-                    "episode_attacked_fraction": float((self.ep_attacked / self.ep_len).mean()),
-                }
-                self._reset_envs()
+            with torch.inference_mode():  # V of the observation after decision t
                 next_value = self._values(self.out.obs)
+            buf["next_value"][t] = next_value.reshape(n)
+            if bool(done.any()):
+                buf["cut"][t] = done.repeat_interleave(F)
+                self._end_episodes(done)
+                with torch.inference_mode():  # the re-spawned envs' first values
+                    obs = self.out.obs
+                    next_value = next_value.clone()
+                    next_value[done] = self.critic(obs.self_obs[done], obs.nbr_obs[done],
+                                                   obs.nbr_mask[done])
             value = next_value
         if cfg.normalize:  # ML-Agents updates its normaliser with each batch of experience
             for net in (self.actor.net, self.critic.net):
@@ -378,8 +418,8 @@ class Trainer:
         assert self.out is not None
         t.update(rollout_state_tensors(self.out, self.ep_return, self.ep_error,
                                        self.ep_attacked))
-        info = {"update": self.update, "ep_len": self.ep_len, "optimizer": opt_info,
-                "last_episode": self.last_episode}
+        t["ep.len"], t["ep.limit"] = self.ep_len, self.ep_limit
+        info = {"update": self.update, "optimizer": opt_info, "last_episode": self.last_episode}
         return t, info
 
     def load_state(self, policy: dict[str, torch.Tensor], resume: dict[str, torch.Tensor],
@@ -392,7 +432,13 @@ class Trainer:
         self.sim_gen.set_state(resume["rng.sim"])
         self.sample_gen.set_state(resume["rng.sample"])
         self.out, self.ep_return, self.ep_error, self.ep_attacked = restore_rollout_state(resume)
-        self.ep_len = int(info["ep_len"])
+        B = self.ep_return.shape[0]
+        T = self.params.scenario.episode_steps
+        # checkpoints written before staggered episodes hold one step count for all envs
+        self.ep_len = (resume["ep.len"].clone() if "ep.len" in resume else
+                       torch.full((B,), int(info["ep_len"]), dtype=torch.long))
+        self.ep_limit = (resume["ep.limit"].clone() if "ep.limit" in resume else
+                         torch.full((B,), T, dtype=torch.long))
         self.update = int(info["update"])
         self.last_episode = info.get("last_episode")
 
@@ -415,7 +461,8 @@ def build_trainer(cfg: PPOConfig) -> Trainer:
     opt = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()), lr=cfg.lr)
     return Trainer(cfg, params, actor, critic, opt,
                    torch.Generator().manual_seed(cfg.seed),
-                   torch.Generator().manual_seed(cfg.seed + 1_000_003))
+                   torch.Generator().manual_seed(cfg.seed + 1_000_003),
+                   make_step_fn(params, cfg.sim))
 
 
 LOG_FIELDS = ["update", "steps", "wall_s", "samples_per_s", "mean_step_reward",

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,7 +37,7 @@ from resform.learning.runs import (
     write_checkpoint,
     write_final,
 )
-from resform.simulation.core import SimParams, StepOutput, reset, step
+from resform.simulation.core import SimParams, StepOutput, make_step_fn, reset
 from resform.simulation.observation import PolicyObservation
 from resform.simulation.scenario import load_scenario
 
@@ -65,6 +66,7 @@ class SACTrainer:
     sim_gen: torch.Generator
     sample_gen: torch.Generator
     buffer: dict[str, torch.Tensor]
+    step_fn: Callable  # the simulator step of cfg.sim (make_step_fn)
     size: int = 0
     ptr: int = 0
     sim_steps: int = 0
@@ -127,7 +129,7 @@ class SACTrainer:
             action = (mean + self.actor.log_std.exp() * eps).clamp(-1.0, 1.0)
         r_sum = torch.zeros_like(self.ep_return)
         for _ in range(self.cfg.decision_period):  # hold the action, sum the rewards
-            self.out = step(self.params, self.out.state, action)
+            self.out = self.step_fn(self.params, self.out.state, action)
             m = self.out.metrics
             r_sum += self.out.reward
             self.ep_return += self.out.reward
@@ -297,7 +299,7 @@ def build_sac_trainer(cfg: SACConfig) -> SACTrainer:
         torch.optim.Adam(list(q1.parameters()) + list(q2.parameters()), lr=cfg.lr),
         torch.optim.Adam([log_alpha], lr=cfg.lr),
         torch.Generator().manual_seed(cfg.seed), torch.Generator().manual_seed(cfg.seed + 7),
-        buffer)
+        buffer, make_step_fn(params, cfg.sim))
 
 
 def train_sac(cfg: SACConfig, out_dir: str | Path, resume: bool = False,

@@ -10,8 +10,9 @@ a follower's thrust comes from an inner loop that tracks its velocity command,
 p''_i = (v_cmd - v_i) / tau. Both accelerations are clipped in norm to ``accel_max``.
 Integration is semi-implicit Euler with step ``dt``.
 
-Episodes have a fixed length and no early termination, so every environment of a batch
-is at the same step; ``done`` is a time-limit truncation (bootstrap it, do not zero it).
+Episodes have a fixed length and no early termination; ``done`` is a time-limit truncation
+(bootstrap it, do not zero it). Environments reset together by :func:`reset` are at the
+same step; :func:`reset_where` re-spawns some of them only (trainers stagger episodes).
 
 Speed: :func:`step` is the eager reference. :func:`make_step_fn` (or
 ``Simulator(..., compiled=True)``) returns a drop-in step with the same outputs, optionally
@@ -197,6 +198,41 @@ def reset(params: SimParams, batch: int, gen: torch.Generator,
     meas, obs, reward, metrics = _observe(params, state, torch.zeros(batch, F, 3, device=dev))
     return StepOutput(state, meas, obs, torch.zeros_like(reward),
                       torch.zeros(batch, dtype=torch.bool, device=dev), metrics)
+
+
+def reset_where(params: SimParams, out: StepOutput, done: torch.Tensor,
+                gen: torch.Generator) -> StepOutput:
+    """Re-spawn the environments where ``done`` ``[B]`` is True and keep the others: a
+    per-environment reset, for a trainer whose environments' episodes are out of step.
+
+    The fresh environments are drawn by ``reset(params, k, gen)`` (k = how many are done), so
+    with every environment done this is exactly ``reset(params, B, gen)``. The output's
+    state, measurements and observation are the merged ones; ``reward`` and ``metrics`` of
+    a re-spawned environment are those of its fresh start, and ``done`` is False there.
+    """
+    B = done.shape[0]
+    k = int(done.sum())
+    if k == B:
+        return reset(params, B, gen)
+    if k == 0:
+        return out
+    fresh = reset(params, k, gen)
+    idx = done.nonzero().squeeze(-1)
+
+    def merge(old: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
+        return old.index_copy(0, idx, new)
+
+    def merge_tuple(old: NamedTuple, new: NamedTuple, skip: tuple[str, ...] = ()) -> NamedTuple:
+        return type(old)(**{f: getattr(old, f) if f in skip else merge(getattr(old, f),
+                                                                          getattr(new, f))
+                            for f in old._fields})
+
+    return StepOutput(
+        merge_tuple(out.state, fresh.state),
+        merge_tuple(out.meas, fresh.meas, skip=("offsets",)),  # offsets: [F, 3], not batched
+        merge_tuple(out.obs, fresh.obs),
+        merge(out.reward, fresh.reward), merge(out.done, fresh.done),
+        {name: merge(v, fresh.metrics[name]) for name, v in out.metrics.items()})
 
 
 def _clip_norm(a: torch.Tensor, max_norm: float) -> torch.Tensor:
