@@ -132,6 +132,17 @@ def test_cli_typo_is_exit_2_before_any_work(tmp_path, capsys):
     assert "'normalize'" in capsys.readouterr().err
     assert main(["train", "--set", "n-envs=0", "--out", str(out), "--quiet"]) == 2
     assert "'n_envs'" in capsys.readouterr().err
+    assert main(["train", "--set", "seed=18446744073709551615", "--out", str(out)]) == 2
+    assert "'seed'" in capsys.readouterr().err
+    # the scenario and the buffer are checked before the run directory is made
+    bad = tmp_path / "bad.toml"
+    bad.write_text("name = 'x'\nnonsense = 1\n")
+    assert main(["train", "--scenario", str(bad), "--out", str(out), "--quiet"]) == 2
+    assert "nonsense" in capsys.readouterr().err
+    assert main(["train", "--scenario", "nosuch", "--out", str(out), "--quiet"]) == 2
+    assert main(["train", "--set", "batch_size=999999", "--set", "sim=eager", "--out",
+                 str(out), "--quiet"]) == 2
+    assert "'batch_size'" in capsys.readouterr().err
     assert not out.exists()  # nothing was created
 
 
@@ -143,6 +154,8 @@ def test_cli_resume_reads_a_checked_config(tmp_path, capsys):
     assert "'epochs'" in capsys.readouterr().err
     assert main(["train", "--resume", str(run), "--set", "lr=0.1", "--quiet"]) == 2
     assert "only --steps" in capsys.readouterr().err
+    assert main(["train", "--resume", str(run), "--algo", "sac", "--quiet"]) == 2
+    assert "--algo" in capsys.readouterr().err
 
 
 def test_batch_larger_than_the_buffer_is_refused():

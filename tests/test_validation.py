@@ -365,3 +365,21 @@ def test_one_non_finite_number_anywhere_in_the_summary_is_refused() -> None:
     with pytest.raises(MetricError, match="controller 'displacement' on scenario 'circle': "
                        "metric return_mean is inf"):
         roll.summary()
+
+
+def test_durations_and_integers_are_bounded(tmp_path, capsys) -> None:
+    """A valid-looking file must not ask for a table of billions of rows: integers are
+    bounded like numbers, a flight mission lasts at most an hour, and ``--duration`` obeys
+    the same rule (``inf`` used to reach the table and fail with no field named)."""
+    from importlib import resources
+
+    assert "scenario field 'episode_steps'" in _scenario_error(
+        lambda r: r.update(episode_steps=10**12))
+    assert "flight config field 'mission.duration': must be <= 3600" in _flight_error(
+        lambda r: r["mission"].update(duration=5000.0))
+    shipped = resources.files("resform.deployment").joinpath("scenarios/paper_flight_fake.toml")
+    good = _write(tmp_path, shipped.read_text(), "flight.toml")
+    for bad in ("inf", "0", "7200"):
+        assert main(["fly", "--config", str(good), "--dry-run", "--no-keys",
+                     "--duration", bad]) == 2
+        assert "--duration" in capsys.readouterr().err

@@ -77,7 +77,7 @@ def _parse_set(pairs: list[str] | None) -> dict:
 def _cmd_train(args: argparse.Namespace) -> int:
     from resform.learning.config import CONFIGS, config_from_dict, config_help
 
-    cls = CONFIGS[args.algo]
+    cls = CONFIGS[args.algo or "ppo"]
     if args.help_config:
         for name, text in config_help(cls).items():
             print(f"  {name:18s} {text} (default: {getattr(cls(), name)!r})")
@@ -85,11 +85,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.resume:  # the run's config.json says which trainer and how
         from resform.learning.train import resume_run
 
-        fixed = [f"--{k}" for k in ("set", "encoder", "seed", "scenario")
+        fixed = [f"--{k}" for k in ("algo", "set", "encoder", "seed", "scenario")
                  if getattr(args, k) not in (None, [])]
         if fixed:
             print(f"resform train --resume: {', '.join(fixed)} would change the run's saved "
-                  "config (only --steps may)", file=sys.stderr)
+                  "config (only --steps may; the run's config.json names its algo)",
+                  file=sys.stderr)
             return 2
 
         out = Path(args.resume)
@@ -169,8 +170,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_reproduce)
 
     tr = sub.add_parser("train", help="train a follower policy (PPO or SAC)")
-    tr.add_argument("--algo", choices=("ppo", "sac"), default="ppo",
-                    help="the trainer of a new run (a resumed run keeps its own)")
+    tr.add_argument("--algo", choices=("ppo", "sac"),
+                    help="the trainer of a new run (default ppo; a resumed run keeps its own)")
     tr.add_argument("--encoder", help="neighbour encoder: gat (default for ppo), gat-sigmoid, "
                     "entity, flatten (default for sac; alias mlp)")
     tr.add_argument("--steps", type=int, help="agent-steps (default 3,000,000)")

@@ -95,7 +95,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from resform.deployment.links import URI_SCHEMES, DroneLink, LinkError
+from resform.deployment.links import URI_SCHEMES, DroneLink, LinkError, is_crazyflie_uri
 
 __all__ = [
     "URI_SCHEMES",
@@ -225,8 +225,7 @@ class CrazyflieLink(DroneLink):
         keepalive_interval: float = 0.1,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        if not isinstance(uri, str) or not uri.startswith(URI_SCHEMES) or \
-                len(uri) <= len(uri.split("://")[0]) + 3:
+        if not is_crazyflie_uri(uri):
             raise ValueError(f"not a Crazyflie URI (expected {', '.join(URI_SCHEMES)}...): "
                              f"{uri!r}")
         if not takeoff_height > 0:

@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 
 from resform.deployment.errors import FlightError
-from resform.deployment.flight_config import FlightConfig
+from resform.deployment.flight_config import FlightConfig, checked_duration
 from resform.deployment.flight_log import FlightLogWriter
 from resform.deployment.formation import FormationController, LeaderReference, PoseTracker
 from resform.deployment.hardware import Hardware
@@ -107,10 +107,8 @@ class FlightRuntime:
                  pose_providers: Mapping[str, PoseProvider] | None = None,
                  policy: OnnxPolicy | None = None, log_path: str | Path | None = None,
                  install_signal_handlers: bool = False, read_stdin: bool = False) -> None:
-        if duration is not None:
-            if not duration > 0:
-                raise ValueError(f"--duration must be > 0, got {duration}")
-            cfg = cfg.with_(duration=float(duration))
+        if duration is not None:  # the rule of mission.duration
+            cfg = cfg.with_(duration=checked_duration(duration))
         self.cfg = cfg
         self.dry_run = dry_run
         self.names = cfg.names

@@ -30,7 +30,7 @@ from typing import Annotated, Any, Literal, get_args
 
 from pydantic import Field
 
-from resform.deployment.links import URI_SCHEMES
+from resform.deployment.links import URI_SCHEMES, is_crazyflie_uri
 from resform.simulation import schema
 from resform.simulation.scenario import Trajectory
 from resform.simulation.schema import UNSET, FieldError, Table
@@ -230,10 +230,12 @@ class FlightConfig:
 # --------------------------------------------------------------------------------------------
 
 Gain = Annotated[schema.Positive, Field(le=20.0)]
+#: A mission's length (s): the leader's path is tabulated at 2 ms, so an hour is the bound.
+MissionDuration = Annotated[schema.Positive, Field(le=3600.0)]
 
 
 class _Mission(Table):
-    duration: schema.Positive = UNSET
+    duration: MissionDuration = UNSET
 
 
 class _Leader(Table):
@@ -360,9 +362,7 @@ def _drone(d: _Drone, k: int) -> DroneConfig:
                                  "not by ip (uri missing; is this drone a tello?)")
             raise FieldError(f"{p}uri", "missing (required for link = \"crazyflie\", e.g. "
                              "\"radio://0/80/2M/E7E7E7E7E7\")")
-        scheme = d.uri.split("://", 1)[0] + "://"
-        if scheme not in URI_SCHEMES or len(d.uri) == len(scheme) or any(
-                c.isspace() for c in d.uri):
+        if not is_crazyflie_uri(d.uri):
             raise FieldError(f"{p}uri", f"expected a Crazyflie URI starting with "
                              f"{', '.join(URI_SCHEMES)} (e.g. \"radio://0/80/2M/E7E7E7E7E7\"), "
                              f"got {d.uri!r}")
@@ -527,3 +527,15 @@ def load_flight_config(source: str | Path) -> FlightConfig:
     except tomllib.TOMLDecodeError as exc:
         raise FlightConfigError(f"flight config '{source}': TOML syntax error: {exc}") from exc
     return validate_flight_dict(raw, name=name, source=where)
+
+
+class _Duration(Table):
+    duration: MissionDuration
+
+
+def checked_duration(value: Any, field: str = "--duration") -> float:
+    """``value`` as a mission duration (s), by the rule of ``mission.duration``."""
+    try:
+        return float(schema.parse(_Duration, {"duration": value}).duration)
+    except FieldError as exc:
+        raise FlightConfigError(f"{field}: {exc.reason}") from None

@@ -32,12 +32,22 @@ from collections.abc import Sequence
 from types import TracebackType
 from typing import Self
 
-__all__ = ["URI_SCHEMES", "DroneLink", "LinkError"]
+__all__ = ["URI_SCHEMES", "DroneLink", "LinkError", "is_crazyflie_uri"]
 
 #: URI schemes of cflib's drivers (Crazyradio, USB cable, UDP and TCP, e.g. a simulator).
 #: Here, not in the Crazyflie driver, so the flight config can check a ``uri`` without
 #: importing a driver.
 URI_SCHEMES = ("radio://", "usb://", "udp://", "tcp://")
+
+
+def is_crazyflie_uri(uri: object) -> bool:
+    """A cflib URI: one of :data:`URI_SCHEMES`, an address after it, no white space (the one
+    rule of the flight config and the Crazyflie driver)."""
+    if not isinstance(uri, str):
+        return False
+    scheme = uri.split("://", 1)[0] + "://"
+    return scheme in URI_SCHEMES and len(uri) > len(scheme) and not any(
+        c.isspace() for c in uri)
 
 
 class LinkError(RuntimeError):

@@ -21,14 +21,23 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-#: Neighbour encoders (``resform.learning.encoders.make_encoder``); ``mlp`` is accepted as
-#: the old name of ``flatten``.
-Encoder = Literal["gat", "gat-sigmoid", "entity", "flatten"]
-ENCODER_ALIASES = {"mlp": "flatten"}
+from resform.learning.encoders import ENCODER_ALIASES, ENCODERS
+from resform.learning.networks import FUSE_MODES
 
 #: The commit before the lean core (issue 10): the options and values docs/design.md
 #: measured and refuted were removed after it, and still run there.
 PRE_LEAN_COMMIT = "e32411e"
+
+#: Neighbour encoders (``resform.learning.encoders.make_encoder``) and how the encoder
+#: meets o1 (``resform.learning.networks.EncodedMLP``): the one list of each.
+Encoder = Literal[ENCODERS]  # type: ignore[valid-type]
+Fuse = Literal[FUSE_MODES]  # type: ignore[valid-type]
+Sim = Literal["auto", "compiled", "eager"]
+
+_SCENARIO_HELP = ("training scenario: built-in name (train-tilt30, the shipped policies'; "
+                  "train-tilt, 15 deg copies; train, the paper's planar pool) or TOML file")
+_SIM_HELP = ("the rollout's simulator step: compiled (torch.compile, fast) | eager (the "
+             "reference) | auto (compiled, eager with a warning where compiling fails)")
 
 
 class ConfigError(ValueError):
@@ -40,8 +49,24 @@ def _f(default: Any, help: str, **constraints: Any) -> Any:  # noqa: A002 - mirr
 
 
 class _Config(BaseModel):
+    """The fields PPO and SAC share, and the checking rules of both."""
+
     model_config = ConfigDict(extra="forbid", strict=True, validate_assignment=True,
                               allow_inf_nan=False)
+
+    scenario: str = _f("train-tilt30", _SCENARIO_HELP, min_length=1)
+    total_steps: int = _f(3_000_000, "agent-steps (follower decisions) to train for",
+                          ge=0, le=10**12)
+    seed: int = _f(0, "seed of the network init, the simulator and the action sampling",
+                   ge=0, le=2**32 - 1)
+    sim: Sim = _f("auto", _SIM_HELP)
+    decision_period: int = _f(5, "simulator steps each action is held (ML-Agents' "
+                              "DecisionRequester default 5: 10 Hz decisions at dt = 0.02)",
+                              ge=1, le=1000)
+    hidden: int = _f(256, "units in each of the two hidden layers", ge=1, le=65_536)
+    checkpoints: int = _f(10, "checkpoints written over the run (plus the final one)",
+                          ge=1, le=100_000)
+    threads: int = _f(0, "torch intra-op threads; 0 keeps torch's default", ge=0, le=1024)
 
     @field_validator("encoder", mode="before", check_fields=False)
     @classmethod
@@ -57,70 +82,60 @@ class PPOConfig(_Config):
     """PPO on the batched simulator, one policy shared by every follower."""
 
     algo: Literal["ppo"] = _f("ppo", "the trainer (recorded so a run resumes with it)")
-    scenario: str = _f("train-tilt30", "training scenario: built-in name (train-tilt30, the "
-                       "shipped policies'; train-tilt, 15 deg copies; train, the paper's "
-                       "planar pool) or TOML file", min_length=1)
     encoder: Encoder = _f("gat", "neighbour encoder: gat | gat-sigmoid (the paper's plain "
                           "sigmoid) | entity | flatten (attention-free; alias mlp)")
-    total_steps: int = _f(3_000_000, "agent-steps (follower decisions) to train for", ge=0)
-    seed: int = _f(0, "seed of the network init, the simulator and the action sampling", ge=0)
     n_envs: int = _f(32, "parallel environments (each with F followers) (ours); "
-                     "n_envs x F x horizon agent-steps make one update's buffer", ge=1)
+                     "n_envs x F x horizon agent-steps make one update's buffer",
+                     ge=1, le=65_536)
     horizon: int = _f(64, "time horizon: decisions per env per rollout; the trace is cut "
                       "and bootstrapped with V(next) there (the paper's 128 with 16 envs; "
-                      "docs/design.md)", ge=1)
-    sim: Literal["auto", "compiled", "eager"] = _f(
-        "auto", "the rollout's simulator step: compiled (torch.compile, fast) | eager (the "
-        "reference) | auto (compiled, eager with a warning where compiling fails)")
+                      "docs/design.md)", ge=1, le=100_000)
     stagger: bool = _f(True, "spread the environments over the episode's phases: each "
                        "env's first episode ends at a random decision (ours; off: all envs "
                        "run in step, as with the paper's settings)")
-    decision_period: int = _f(5, "simulator steps each action is held (ML-Agents' "
-                              "DecisionRequester default 5: 10 Hz decisions at dt = 0.02)",
-                              ge=1)
-    batch_size: int = _f(1024, "minibatch size (agent-steps)", ge=1)
-    epochs: int = _f(3, "passes over each rollout buffer", ge=1)
-    lr: float = _f(3e-4, "Adam learning rate (decays linearly to 1e-10)", ge=0.0)
+    batch_size: int = _f(1024, "minibatch size (agent-steps)", ge=1, le=10**7)
+    epochs: int = _f(3, "passes over each rollout buffer", ge=1, le=1000)
+    lr: float = _f(3e-4, "Adam learning rate (decays linearly to 1e-10)", ge=0.0, le=1.0)
     lr_schedule: Literal["linear", "constant"] = _f(
         "linear", "linear | constant (applies to lr, clip and entropy)")
     gamma: float = _f(0.99, "discount factor", ge=0.0, le=1.0)
     gae_lambda: float = _f(0.95, "GAE lambda", ge=0.0, le=1.0)
     clip_eps: float = _f(0.2, "PPO clip epsilon, also the value-clip range (decays to 0.1)",
-                         gt=0.0)
-    entropy_beta: float = _f(0.01, "entropy bonus (decays to 1e-5)", ge=0.0)
-    value_coef: float = _f(0.5, "weight of the value loss", ge=0.0)
-    max_grad_norm: float = _f(0.5, "global gradient-norm clip; 0 disables (ours)", ge=0.0)
-    hidden: int = _f(256, "units in each of the two hidden layers", ge=1)
+                         gt=0.0, le=10.0)
+    entropy_beta: float = _f(0.01, "entropy bonus (decays to 1e-5)", ge=0.0, le=100.0)
+    value_coef: float = _f(0.5, "weight of the value loss", ge=0.0, le=1e6)
+    max_grad_norm: float = _f(0.5, "global gradient-norm clip; 0 disables (ours)",
+                              ge=0.0, le=1e6)
     normalize: bool = _f(True, "running observation normalisation (ML-Agents' normalize "
                          "option; on, see docs/design.md)")
     init_log_std: float = _f(math.log(1.0 / 3.0), "initial log-std of the Gaussian policy "
-                             "(ML-Agents' std 1 on its [-3, 3] action scale)")
+                             "(ML-Agents' std 1 on its [-3, 3] action scale)",
+                             ge=-20.0, le=5.0)
     std_final: float = _f(0.0, "exploration schedule (ours): when > 0 the policy's std is "
                           "capped by a bound falling linearly from exp(init_log_std) at the "
                           "start to std_final at the end of training (the learned log-std "
                           "moves freely below it; in practice the cap binds throughout, "
                           "which makes the entropy bonus inert); 0: ML-Agents' learned std",
                           ge=0.0)
-    fuse: Literal["concat", "estimate"] = _f(
+    fuse: Fuse = _f(
         "concat", "how the encoder output meets o1: concat (the paper's MLP(o1 || s')) | "
         "estimate (the encoder's link readout estimates the blanked link fields, the trunk "
         "acts on o1 alone, a jammed follower on its estimate as if linked; ours)")
     aux_coef: float = _f(0.0, "weight of the link estimator's auxiliary loss (needs fuse = "
                          "estimate): the link readout regresses the true slot error and "
                          "leader velocity from the neighbours, on every follower's data as "
-                         "if jammed; 0 disables (ours)", ge=0.0)
-    checkpoints: int = _f(10, "checkpoints written over the run (plus the final one)", ge=1)
-    threads: int = _f(0, "torch intra-op threads; 0 keeps torch's default", ge=0)
+                         "if jammed; 0 disables (ours)", ge=0.0, le=1e6)
     log_every: int = _f(1, "write a CSV row every this many updates", ge=1)
 
     @model_validator(mode="after")
     def _consistent(self) -> PPOConfig:
         if not self.std_final <= math.exp(self.init_log_std):
-            raise ValueError(f"std_final: must be 0 (off) or in (0, exp(init_log_std) = "
-                             f"{math.exp(self.init_log_std):.4g}], got {self.std_final}")
+            raise ValueError(f"config field 'std_final': must be 0 (off) or in (0, "
+                             f"exp(init_log_std) = {math.exp(self.init_log_std):.4g}], "
+                             f"got {self.std_final}")
         if self.aux_coef > 0 and self.fuse != "estimate":
-            raise ValueError("aux_coef: > 0 trains the link readout, which needs fuse = "
-                             f"'estimate' (fuse is {self.fuse!r})")
+            raise ValueError("config field 'aux_coef': > 0 trains the link readout, which "
+                             f"needs fuse = 'estimate' (fuse is {self.fuse!r})")
         return self
 
 
@@ -128,34 +143,23 @@ class SACConfig(_Config):
     """SAC (attention-free by default) for the paper's SAC column."""
 
     algo: Literal["sac"] = _f("sac", "the trainer (recorded so a run resumes with it)")
-    scenario: str = _f("train-tilt30", "training scenario: built-in name (train-tilt30, the "
-                       "shipped policies'; train-tilt, 15 deg copies; train, the paper's "
-                       "planar pool) or TOML file", min_length=1)
     encoder: Encoder = _f("flatten", "neighbour encoder: flatten (the paper's SAC has no "
                           "attention; alias mlp) | gat | gat-sigmoid | entity")
-    total_steps: int = _f(3_000_000, "agent-steps to train for", ge=0)
-    seed: int = _f(0, "seed", ge=0)
-    n_envs: int = _f(16, "parallel environments (ours)", ge=1)
-    sim: Literal["auto", "compiled", "eager"] = _f(
-        "auto", "the simulator step: compiled | eager (the reference) | auto (as PPO)")
-    decision_period: int = _f(5, "simulator steps each action is held (as PPO)", ge=1)
-    batch_size: int = _f(1024, "minibatch size", ge=1)
+    n_envs: int = _f(16, "parallel environments (ours)", ge=1, le=65_536)
+    batch_size: int = _f(1024, "minibatch size", ge=1, le=10**7)
     buffer_size: int = _f(10240, "replay size (agent-steps): the Table's buffer size; its "
                           "'Replay size 1000' cannot feed 1024-sample batches, so we read it "
-                          "as ML-Agents' buffer_init_steps (see warmup_steps)", ge=1)
-    lr: float = _f(3e-4, "Adam learning rate (linear decay like PPO)", ge=0.0)
+                          "as ML-Agents' buffer_init_steps (see warmup_steps)", ge=1, le=10**8)
+    lr: float = _f(3e-4, "Adam learning rate (linear decay like PPO)", ge=0.0, le=1.0)
     gamma: float = _f(0.99, "discount factor", ge=0.0, le=1.0)
     tau: float = _f(0.005, "target-network interpolation factor", ge=0.0, le=1.0)
     steps_per_update: float = _f(10.0, "agent-steps collected per gradient update "
-                                 "(ML-Agents' steps_per_update)", gt=0.0)
+                                 "(ML-Agents' steps_per_update)", ge=1e-3, le=1e6)
     init_entcoef: float = _f(0.5, "initial entropy coefficient (learned, target -|A|)",
-                             gt=0.0)
+                             ge=1e-8, le=1e6)
     warmup_steps: int = _f(1000, "agent-steps of uniform random actions before learning "
                            "(ML-Agents' buffer_init_steps; the Table's 'Replay size 1000')",
-                           ge=0)
-    hidden: int = _f(256, "units in each of the two hidden layers", ge=1)
-    checkpoints: int = _f(10, "checkpoints written over the run", ge=1)
-    threads: int = _f(0, "torch intra-op threads; 0 keeps torch's default", ge=0)
+                           ge=0, le=10**12)
     log_every: int = _f(20, "write a CSV row every this many simulator steps", ge=1)
 
 
@@ -167,18 +171,33 @@ def config_help(cls: type[_Config]) -> dict[str, str]:
     return {name: f.description or "" for name, f in cls.model_fields.items()}
 
 
-def _describe(err: dict) -> str:
+def _describe(err: dict, cls: type[_Config]) -> str:
     field = ".".join(str(p) for p in err["loc"]) or "config"
     msg = err["msg"].removeprefix("Value error, ")
-    removed = (f" (options and values removed from the lean core still run at commit "
-               f"{PRE_LEAN_COMMIT}: docs/design.md; scripts/upgrade_run_config.py updates a "
-               "run made before it)")
-    if err["type"] == "extra_forbidden":
-        return f"config field '{field}': unknown field{removed}"
     if err["type"] == "value_error":  # a model-level rule: the message names its field
-        return f"config {msg}"
-    hint = removed if err["type"] == "literal_error" else ""
+        return msg
+    if err["type"] == "extra_forbidden":
+        return (f"config field '{field}': unknown field, got {err.get('input')!r} (the "
+                f"{cls.__name__} fields are listed by --help-config)")
+    if err["type"] == "literal_error" and field == "algo":
+        return (f"config field 'algo': this run is {cls.model_fields['algo'].default!r}, "
+                f"got {err.get('input')!r} (a {err.get('input')} run needs --algo "
+                f"{err.get('input')})")
+    hint = ""
+    if err["type"] == "literal_error" and field == "encoder":
+        hint = " ('mlp' is accepted as the old name of 'flatten')"
     return f"config field '{field}': {msg}, got {err.get('input')!r}{hint}"
+
+
+def _removed_note(errors: list[dict]) -> str:
+    """One pointer to the pre-lean commit, when an error may come from a removed option."""
+    if any(e["type"] == "extra_forbidden" or (e["type"] == "literal_error"
+                                               and e["loc"][:1] in (("encoder",), ("fuse",)))
+           for e in errors):
+        return (f" (an option or value removed from the lean core still runs at commit "
+                f"{PRE_LEAN_COMMIT}, docs/design.md; scripts/upgrade_run_config.py updates a "
+                "run made before it)")
+    return ""
 
 
 def config_from_dict(cls: type[_Config], d: dict) -> Any:
@@ -188,7 +207,9 @@ def config_from_dict(cls: type[_Config], d: dict) -> Any:
     try:
         return cls.model_validate(d)
     except ValidationError as exc:
-        raise ConfigError("; ".join(_describe(e) for e in exc.errors())) from None
+        errors = exc.errors()
+        raise ConfigError("; ".join(_describe(e, cls) for e in errors)
+                          + _removed_note(errors)) from None
 
 
 #: Fields added after runs were saved without them, each with the value that reproduces

@@ -177,9 +177,10 @@ class FlattenEncoder(nn.Module):
         return torch.cat([nbr * m, m], dim=-1).flatten(-2)
 
 
-#: Encoder names; ``mlp`` is the old name of ``flatten`` (the shipped attention-free
-#: weights record it).
-ENCODERS = ("gat", "gat-sigmoid", "entity", "flatten", "mlp")
+#: Encoder names, and old names still accepted (the shipped attention-free weights record
+#: ``mlp``).
+ENCODERS = ("gat", "gat-sigmoid", "entity", "flatten")
+ENCODER_ALIASES = {"mlp": "flatten"}
 
 
 def make_encoder(kind: str, self_dim: int, nbr_dim: int, n_max: int) -> nn.Module:
@@ -191,6 +192,7 @@ def make_encoder(kind: str, self_dim: int, nbr_dim: int, n_max: int) -> nn.Modul
         return GATEncoder(self_dim, nbr_dim, centered=False)
     if kind == "entity":
         return EntityAttentionEncoder(self_dim, nbr_dim)
-    if kind in ("flatten", "mlp"):
+    kind = ENCODER_ALIASES.get(kind, kind)
+    if kind == "flatten":
         return FlattenEncoder(nbr_dim, n_max)
     raise ValueError(f"unknown encoder {kind!r} ({' | '.join(ENCODERS)})")

@@ -41,7 +41,8 @@ limit (no true terminal state). One iteration (:meth:`Trainer.collect`, then
 Every decision counts alike in the update. A decision is *jammed* when the link flag of
 the observation it was taken on is down (``o1[LINK_FLAG] == 0``): that is the only attack
 information the policy has, and the ``estimate`` fuse switches on it. The log's
-``attacked_fraction`` counts those decisions.
+``jammed_fraction`` counts those decisions (``episode_attacked_fraction`` is the simulator's
+``attacked`` metric over the episode's steps, as in ``resform eval``).
 """
 
 from __future__ import annotations
@@ -466,7 +467,7 @@ def build_trainer(cfg: PPOConfig) -> Trainer:
 
 
 LOG_FIELDS = ["update", "steps", "wall_s", "samples_per_s", "mean_step_reward",
-              "formation_error", "attacked_fraction", "episode_return",
+              "formation_error", "jammed_fraction", "episode_return",
               "episode_formation_error", "episode_attacked_fraction", "loss_policy",
               "loss_value", "entropy", "approx_kl", "clip_frac", "lr", "clip_eps", "beta", "std",
               "loss_aux"]
@@ -484,11 +485,11 @@ def train_ppo(cfg: PPOConfig, out_dir: str | Path, resume: bool = False,
     would, leaving a resumable run.
     """
     out = Path(out_dir)
-    if not resume:
-        start_run(out, cfg)
-    tr = build_trainer(cfg)
+    tr = build_trainer(cfg)  # the scenario and the buffer are checked before out is made
     if resume:
         resume_from_latest(tr, out)
+    else:
+        start_run(out, cfg)
     log = RunLog(out, LOG_FIELDS, tr.update)
     ck_at = checkpoint_updates(tr.n_updates, cfg.checkpoints)
     bar = tqdm(total=tr.n_updates * tr.update_size, initial=tr.steps_done, unit="step",
@@ -505,7 +506,7 @@ def train_ppo(cfg: PPOConfig, out_dir: str | Path, resume: bool = False,
             "samples_per_s": round((tr.steps_done - steps_at_start) / max(wall, 1e-9), 1),
             "mean_step_reward": float(buf["reward"].mean()),
             "formation_error": float(buf["error"].mean()),
-            "attacked_fraction": float((buf["self_obs"][..., LINK_FLAG] == 0).float().mean()),
+            "jammed_fraction": float((buf["self_obs"][..., LINK_FLAG] == 0).float().mean()),
             **(tr.last_episode or NO_EPISODE_YET),
             **stats,
         }
@@ -513,7 +514,7 @@ def train_ppo(cfg: PPOConfig, out_dir: str | Path, resume: bool = False,
             log.write(row)
         bar.update(tr.update_size)
         bar.set_postfix(ret=f"{row['episode_return']:.3f}", e_f=f"{row['formation_error']:.3f}",
-                        att=f"{row['attacked_fraction']:.2f}")
+                        jam=f"{row['jammed_fraction']:.2f}")
         if on_update is not None:
             on_update(row)
         stopping = stop_after is not None and tr.steps_done >= stop_after

@@ -133,8 +133,8 @@ class RunLog:
             rows = list(csv.DictReader(fh))
         keep = [r for r in rows if int(r["update"]) <= update]
         if len(keep) != len(rows) or update == 0:
-            with self.path.open("w", newline="") as fh:
-                w = csv.DictWriter(fh, fieldnames=self.fields)
+            with self.path.open("w", newline="") as fh:  # columns of older versions drop
+                w = csv.DictWriter(fh, fieldnames=self.fields, extrasaction="ignore")
                 w.writeheader()
                 w.writerows(keep)
 

@@ -42,7 +42,7 @@ from resform.simulation.observation import PolicyObservation
 from resform.simulation.scenario import load_scenario
 
 SAC_LOG_FIELDS = ["update", "steps", "wall_s", "samples_per_s", "mean_step_reward",
-                  "formation_error", "attacked_fraction", "episode_return",
+                  "formation_error", "jammed_fraction", "episode_return",
                   "episode_formation_error", "episode_attacked_fraction", "loss_q", "loss_pi",
                   "alpha", "entropy", "lr", "grad_updates"]
 
@@ -142,7 +142,7 @@ class SACTrainer:
         self.sim_steps += 1
         stats = {"mean_step_reward": float(r_sum.mean()),
                  "formation_error": float(m["formation_error"].mean()),
-                 "attacked_fraction": float((obs.self_obs[..., LINK_FLAG] == 0).float().mean())}
+                 "jammed_fraction": float((obs.self_obs[..., LINK_FLAG] == 0).float().mean())}
         if bool(self.out.done.any()):
             self.last_episode = {
                 "episode_return": float(self.ep_return.mean()),
@@ -307,11 +307,11 @@ def train_sac(cfg: SACConfig, out_dir: str | Path, resume: bool = False,
     """Train SAC into ``out_dir`` (same layout and resume semantics as
     :func:`resform.learning.ppo.train_ppo`)."""
     out = Path(out_dir)
-    if not resume:
-        start_run(out, cfg)
-    tr = build_sac_trainer(cfg)
+    tr = build_sac_trainer(cfg)  # the scenario is checked before out is made
     if resume:
         resume_from_latest(tr, out)
+    else:
+        start_run(out, cfg)
     n_sim = math.ceil(cfg.total_steps / tr.agents)
     log = RunLog(out, SAC_LOG_FIELDS, tr.sim_steps)
     ck_at = checkpoint_updates(n_sim, cfg.checkpoints)

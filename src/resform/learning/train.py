@@ -26,6 +26,6 @@ def resume_run(out: str | Path, *, total_steps: int | None = None,
     """Continue the run in ``out`` exactly, with its saved config (``total_steps`` may
     extend or shorten it)."""
     cfg = load_run_config(out)
-    if total_steps:
+    if total_steps is not None:
         cfg = cfg.replace(total_steps=total_steps)
     return train(cfg, out, resume=True, stop_after=stop_after, progress=progress)
