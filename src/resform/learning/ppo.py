@@ -9,7 +9,11 @@ limit (no true terminal state). One iteration (:meth:`Trainer.collect`, then
 :meth:`Trainer.update_policy`):
 
 1. **Rollout.** ``horizon`` decisions of ``n_envs`` environments under the current
-   Gaussian policy ``a = mean + sigma * eps`` (the simulator clips ``a`` to [-1, 1]). The
+   Gaussian policy ``a = mean + sigma * eps`` (the simulator clips ``a`` to [-1, 1]),
+   stepped by the compiled simulator (``sim``; the eager one is the reference), the
+   networks under ``torch.inference_mode``. Each environment is re-spawned when its own
+   episode ends; with ``stagger`` the first episodes end at random decisions, so the
+   environments are spread over the episode's phases. The
    std is the learned one under the exploration cap (``std_final``, ours):
    ``log sigma = min(log_std, log cap(f))``, the cap falling linearly from
    ``exp(init_log_std)`` to ``std_final`` in the fraction f of ``total_steps`` done; it is
