@@ -47,8 +47,11 @@ def _cmd_table(args: argparse.Namespace) -> int:
     controllers = args.controllers.split(",") if args.controllers else available_controllers()
     missions = args.missions.split(",") if args.missions else list(BUILTIN_MISSIONS)
     t0 = time.perf_counter()
-    rollouts = evaluate_grid(controllers, missions, args.episodes, args.seed,
-                             progress=not args.quiet)
+    from resform.ray_support import ray_session  # imports Ray only with --ray
+
+    with ray_session(args.ray):
+        rollouts = evaluate_grid(controllers, missions, args.episodes, args.seed,
+                                 progress=not args.quiet, ray=args.ray is not None)
     out = Path(args.out)
     md = write_table(rollouts, out)
     if not args.no_figures:
@@ -114,6 +117,27 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from resform.learning import sweep
+
+    base = {k: v for k, v in (("encoder", args.encoder), ("total_steps", args.steps))
+            if v is not None}
+    base.update(_parse_set(args.set))
+    trials = sweep.plan_trials(args.out, args.algo, base, sweep.parse_seeds(args.seeds),
+                               sweep.parse_grid(args.grid))
+    sweep.preflight(trials)  # every trial checked before any work starts
+    rows = sweep.run_sweep(args.out, trials, ray_address=args.ray, progress=not args.quiet)
+    for r in rows:
+        fte = r["final_training_error"]
+        print(f"{r['status']:8s} {'-' if fte is None else f'{fte:.4f}':>8s}  {r['trial']}")
+    rc, problems = sweep.sweep_exit_code(rows)
+    for p in problems:
+        print(f"resform sweep: {p}", file=sys.stderr)
+    print(f"{sum(r['status'] == 'done' for r in rows)}/{len(rows)} trials done -> "
+          f"{Path(args.out) / 'summary.json'}")
+    return rc
+
+
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from resform.evaluation.reproduce import reproduce
 
@@ -157,6 +181,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--no-figures", action="store_true")
     t.add_argument("--no-animation", action="store_true")
     t.add_argument("--quiet", action="store_true")
+    t.add_argument("--ray", metavar="ADDRESS|local", help="spread the (controller, mission) "
+                   "runs over Ray (local: a local instance); results identical to a local run")
     t.set_defaults(func=_cmd_table)
 
     r = sub.add_parser("reproduce", help="the main job: the paper's whole table and figures")
@@ -187,6 +213,21 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--help-config", action="store_true", help="list the config fields")
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=_cmd_train)
+
+    sw = sub.add_parser("sweep", help="train every seed x grid point (resumable; Ray)")
+    sw.add_argument("--out", required=True, help="sweep directory (trials/, summary.json)")
+    sw.add_argument("--algo", choices=("ppo", "sac"), default="ppo")
+    sw.add_argument("--encoder", help="neighbour encoder (default: the algo's)")
+    sw.add_argument("--seeds", default="0,1,2", help="comma-separated seeds (default 0,1,2)")
+    sw.add_argument("--steps", type=int, help="agent-steps per trial (default 3,000,000)")
+    sw.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a config field in every trial (as for train)")
+    sw.add_argument("--grid", action="append", metavar="KEY=V1,V2",
+                    help="vary a config field: one trial per value (and per seed)")
+    sw.add_argument("--ray", metavar="ADDRESS|local",
+                    help="run the trials as Ray Tune trials (local: a local instance)")
+    sw.add_argument("--quiet", action="store_true")
+    sw.set_defaults(func=_cmd_sweep)
 
     from resform.deployment.commands import add_deployment_commands
 

@@ -32,24 +32,43 @@ def paper_table() -> dict:
     return json.loads(text)
 
 
+def evaluate_pair(controller: str, mission: str, episodes: int, seed: int,
+                  policy_dir: Path | None = None) -> Rollout:
+    """One cell of the grid: ``controller``'s episodes on ``mission`` (checked metrics)."""
+    scen = load_scenario(mission)
+    ctrl = make_controller(controller, scen, policy_dir)
+    roll = run_episodes(scen, ctrl, controller, episodes=episodes, seed=seed)
+    roll.summary()  # MetricError now, on a NaN/inf metric, not after the grid
+    return roll
+
+
 def evaluate_grid(controllers: Iterable[str], missions: Iterable[str] = BUILTIN_MISSIONS,
                   episodes: int = 10, seed: int = 0, policy_dirs: dict[str, Path] | None = None,
-                  progress: bool = True) -> dict[str, dict[str, Rollout]]:
-    """``rollouts[mission][controller]`` for every pair (same seed: same spawns for all)."""
+                  progress: bool = True, ray: bool = False) -> dict[str, dict[str, Rollout]]:
+    """``rollouts[mission][controller]`` for every pair (same seed: same spawns for all).
+
+    With ``ray`` (a Ray connection open, ``resform.ray_support.ray_session``) every pair is
+    a Ray task running :func:`evaluate_pair` with this process's torch thread count, so the
+    rollouts are bitwise those of the local run.
+    """
     controllers, missions = list(controllers), list(missions)
     policy_dirs = policy_dirs or {}
-    rollouts: dict[str, dict[str, Rollout]] = {m: {} for m in missions}
-    bar = tqdm(total=len(controllers) * len(missions), desc="table", disable=not progress,
-               unit="run")
-    for m in missions:
-        scen = load_scenario(m)
-        for c in controllers:
-            bar.set_postfix_str(f"{m} / {c}")
-            ctrl = make_controller(c, scen, policy_dirs.get(c))
-            rollouts[m][c] = run_episodes(scen, ctrl, c, episodes=episodes, seed=seed)
-            rollouts[m][c].summary()  # MetricError now, on a NaN/inf metric, not after the grid
+    jobs = [(c, m, episodes, seed, policy_dirs.get(c)) for m in missions for c in controllers]
+    bar = tqdm(total=len(jobs), desc="table", disable=not progress, unit="run")
+    if ray:
+        from resform.ray_support import ray_map
+
+        done = ray_map(evaluate_pair, jobs, on_done=lambda i: bar.update(1))
+    else:
+        done = []
+        for job in jobs:
+            bar.set_postfix_str(f"{job[1]} / {job[0]}")
+            done.append(evaluate_pair(*job))
             bar.update(1)
     bar.close()
+    rollouts: dict[str, dict[str, Rollout]] = {m: {} for m in missions}
+    for (c, m, *_), roll in zip(jobs, done, strict=True):
+        rollouts[m][c] = roll
     return rollouts
 
 
