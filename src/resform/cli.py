@@ -147,8 +147,11 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         from resform.learning.retrain import retrain_all
 
         policy_dirs = retrain_all(out / "train", seeds=args.seeds, progress=not args.quiet)
-    md = reproduce(out, args.episodes, args.seed, progress=not args.quiet,
-                   policy_dirs=policy_dirs)
+    from resform.ray_support import ray_session  # imports Ray only with --ray
+
+    with ray_session(args.ray):
+        md = reproduce(out, args.episodes, args.seed, progress=not args.quiet,
+                       policy_dirs=policy_dirs, ray=args.ray is not None)
     print(md)
     print(f"written to {out}: table.md, table.csv, table.json, targets.txt, figures/")
     return 0
@@ -193,6 +196,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="retrain GAT-PPO, flatten-PPO and SAC first (3 seeds each)")
     r.add_argument("--seeds", type=int, default=3, help="training seeds with --train")
     r.add_argument("--quiet", action="store_true")
+    r.add_argument("--ray", metavar="ADDRESS|local", help="spread the (controller, mission) "
+                   "runs over Ray (local: a local instance); results identical to a local run")
     r.set_defaults(func=_cmd_reproduce)
 
     tr = sub.add_parser("train", help="train a follower policy (PPO or SAC)")

@@ -76,8 +76,9 @@ def check_targets(table: dict) -> list[str]:
 
 
 def reproduce(out: Path, episodes: int = 10, seed: int = 0, progress: bool = True,
-              policy_dirs: dict[str, Path] | None = None) -> str:
-    """Run the whole job into ``out``; return the markdown table."""
+              policy_dirs: dict[str, Path] | None = None, ray: bool = False) -> str:
+    """Run the whole job into ``out``; return the markdown table. ``ray``: the (controller,
+    mission) pairs run as Ray tasks of the connected Ray instance (identical results)."""
     from resform.evaluation import figures
     from resform.learning.policies import shipped_dir
 
@@ -86,7 +87,7 @@ def reproduce(out: Path, episodes: int = 10, seed: int = 0, progress: bool = Tru
     if policy_dirs:
         controllers += [c for c in policy_dirs if c not in controllers]
     rollouts = evaluate_grid(controllers, BUILTIN_MISSIONS, episodes, seed,
-                             policy_dirs=policy_dirs, progress=progress)
+                             policy_dirs=policy_dirs, progress=progress, ray=ray)
     md = write_table(rollouts, out)
     write_figures(rollouts, out / "figures")
     dirs = {n: shipped_dir() / n for n in ("gat", "ppo", "sac")}
