@@ -72,8 +72,27 @@ class FlatObs(nn.Module):
         return torch.cat([self.norm_self(self_obs), torch.cat([nb, m], -1).flatten(-2)], -1)
 
 
-def build(n_agents: int, n_max: int, hidden: int, critic: str):
-    """The TorchRL actor (ProbabilisticActor) and critic (TensorDictSequential)."""
+class CappedScale(nn.Module):
+    """Our exploration schedule inside TorchRL's actor (``--scale capped``, a diagnostic):
+    a state-independent scale ``exp(min(log_std, log cap))`` with ``log_std`` learned and
+    ``cap`` falling linearly from 1/3 to ``std_final`` (set per update, as
+    ``resform.learning.ppo.capped_log_std``). Maps the trunk's 4 outputs to (loc, scale)."""
+
+    def __init__(self, dim: int = 4, init: float = 1.0 / 3.0) -> None:
+        super().__init__()
+        self.log_std = nn.Parameter(torch.full((dim,), math.log(init)))
+        self.register_buffer("log_cap", torch.tensor(math.log(init)))
+
+    def forward(self, loc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        log_std = torch.minimum(self.log_std, self.log_cap)
+        return loc, log_std.exp().expand_as(loc)
+
+
+def build(n_agents: int, n_max: int, hidden: int, critic: str, scale: str = "state"):
+    """The TorchRL actor (ProbabilisticActor) and critic (TensorDictSequential).
+
+    ``scale``: ``"state"``, TorchRL's recipe (the trunk outputs loc and a state-dependent
+    scale, ``NormalParamExtractor``); ``"capped"``, our schedule (:class:`CappedScale`)."""
     from tensordict.nn import TensorDictModule, TensorDictSequential
     from tensordict.nn.distributions import NormalParamExtractor
     from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
@@ -83,8 +102,9 @@ def build(n_agents: int, n_max: int, hidden: int, critic: str):
                                 out_keys=[(G, "observation")])
     common = {"n_agent_inputs": flat.out_dim, "n_agents": n_agents, "share_params": True,
               "depth": 2, "num_cells": hidden, "activation_class": nn.ReLU}
-    policy_net = nn.Sequential(MultiAgentMLP(n_agent_outputs=8, centralised=False, **common),
-                               NormalParamExtractor())
+    n_out, head = (8, NormalParamExtractor()) if scale == "state" else (4, CappedScale())
+    policy_net = nn.Sequential(MultiAgentMLP(n_agent_outputs=n_out, centralised=False, **common),
+                               head)
     policy_mod = TensorDictModule(policy_net, in_keys=[(G, "observation")],
                                   out_keys=[(G, "loc"), (G, "scale")])
     actor = ProbabilisticActor(
@@ -121,6 +141,7 @@ def train(args: argparse.Namespace) -> None:
     cfg = ck["config"] if ck else {
         "scenario": args.scenario, "seed": args.seed, "n_envs": args.n_envs,
         "horizon": args.horizon, "total_steps": args.total_steps, "critic": args.critic,
+        "scale": args.scale, "std_final": 0.05,
         "hidden": 256, "lr": 3e-4, "gamma": 0.99, "lmbda": 0.95, "clip": 0.2, "epochs": 3,
         "batch_size": 1024, "entropy": 0.01, "value_coef": 0.5, "max_grad_norm": 0.5,
         "decision_period": 5, "sim": args.sim}
@@ -129,7 +150,8 @@ def train(args: argparse.Namespace) -> None:
                    seed=cfg["seed"] + (1000 * ck["update"] if ck else 0), compiled=cfg["sim"],
                    stagger=True)
     F, M = env.n_followers, env.scenario.n_max
-    actor, value, flat, policy_net = build(F, M, cfg["hidden"], cfg["critic"])
+    actor, value, flat, policy_net = build(F, M, cfg["hidden"], cfg["critic"],
+                                           cfg.get("scale", "state"))
     loss = ClipPPOLoss(actor, value, clip_epsilon=cfg["clip"], entropy_coeff=cfg["entropy"],
                        critic_coeff=cfg["value_coef"], loss_critic_type="l2",
                        clip_value=cfg["clip"], normalize_advantage=True)
@@ -152,6 +174,13 @@ def train(args: argparse.Namespace) -> None:
               "re-spawn (staggered)")
     else:
         (out / "config.json").write_text(json.dumps(cfg, indent=2))
+
+    def set_cap(u: int) -> None:  # fixed within an iteration: its rollout and its update
+        if isinstance(policy_net[1], CappedScale):
+            cap = 1.0 / 3.0 - (1.0 / 3.0 - cfg["std_final"]) * u / n_updates
+            policy_net[1].log_cap.fill_(math.log(cap))
+
+    set_cap(update)
     log_path = out / "train_log.csv"
     rows = []
     if log_path.exists():
@@ -216,8 +245,9 @@ def train(args: argparse.Namespace) -> None:
                 opt.step()
                 for k in stats:
                     stats[k].append(float(ld[k].detach()))
-        collector.update_policy_weights_()
         update += 1
+        set_cap(update)
+        collector.update_policy_weights_()
         wall = wall0 + time.perf_counter() - t0
         steps = update * per_update
         row = {"update": update, "steps": steps, "wall_s": round(wall, 2),
@@ -227,7 +257,7 @@ def train(args: argparse.Namespace) -> None:
                "episode_return": float(torch.cat(fin_ret).mean()) if fin_ret else "",
                "episodes": sum(len(x) for x in fin_err), "lr": lr,
                "scale": float(data[G, "scale"].mean()),
-               **{k: sum(v) / len(v) for k, v in stats.items()}}
+               **{k: sum(v) / len(v) if v else float("nan") for k, v in stats.items()}}
         with log_path.open("a", newline="") as f:
             csv.DictWriter(f, LOG_FIELDS).writerow(row)
         if not args.quiet:
@@ -261,7 +291,7 @@ class TorchRLController:
 
         scen = load_scenario(cfg["scenario"])
         _, _, self.flat, self.policy_net = build(scen.n_followers, scen.n_max, cfg["hidden"],
-                                                 cfg["critic"])
+                                                 cfg["critic"], cfg.get("scale", "state"))
         self.flat.load_state_dict(state["flat"])
         self.policy_net.load_state_dict(state["policy"])
         self.period = cfg["decision_period"]
@@ -356,6 +386,8 @@ def main() -> None:
     t.add_argument("--total-steps", type=int, default=3_000_000)
     t.add_argument("--critic", choices=("central", "local"), default="central",
                    help="central: MAPPO; local: IPPO")
+    t.add_argument("--scale", choices=("state", "capped"), default="state",
+                   help="state: TorchRL's state-dependent scale; capped: our std schedule")
     t.add_argument("--sim", default="auto", help="simulator step: auto | compiled | eager")
     t.add_argument("--stop-after", type=int, default=None,
                    help="stop (with a checkpoint) once this many agent-steps are done")
