@@ -76,7 +76,7 @@ def test_staggered_first_episodes_spread_the_cuts(tiny):
     """Each env's first episode ends at a random decision (a multiple of the decision
     period, at most the episode length); afterwards episodes have the full length, and a
     rollout's cuts fall at different decisions for different envs."""
-    tr = build_trainer(_cfg(tiny))
+    tr = build_trainer(_cfg(tiny, stagger=True))
     buf = tr.collect()
     T, dp = 20, 5
     cut = buf["cut"].reshape(12, 8, 3)
@@ -101,8 +101,8 @@ def test_compiled_rollout_matches_the_eager_reference(tiny):
     """The same seeds through the compiled simulator and the eager reference give the same
     rollout buffer (to float32 rounding: the compiled kernels may round in the last bit)."""
     kw = dict(fuse="estimate", aux_coef=1.0, std_final=0.05)
-    eager = build_trainer(_cfg(tiny, **kw))
-    fast = build_trainer(_cfg(tiny, sim="compiled", **kw))
+    eager = build_trainer(_cfg(tiny, stagger=True, **kw))
+    fast = build_trainer(_cfg(tiny, sim="compiled", stagger=True, **kw))
     a, b = eager.collect(), fast.collect()
     assert fast.step_fn.mode == "compiled" and eager.step_fn.mode == "eager"
     assert a.keys() == b.keys()

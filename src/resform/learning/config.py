@@ -84,15 +84,15 @@ class PPOConfig(_Config):
     algo: Literal["ppo"] = _f("ppo", "the trainer (recorded so a run resumes with it)")
     encoder: Encoder = _f("gat", "neighbour encoder: gat | gat-sigmoid (the paper's plain "
                           "sigmoid) | entity | flatten (attention-free; alias mlp)")
-    n_envs: int = _f(32, "parallel environments (each with F followers) (ours); "
+    n_envs: int = _f(16, "parallel environments (each with F followers) (ours); "
                      "n_envs x F x horizon agent-steps make one update's buffer",
                      ge=1, le=65_536)
-    horizon: int = _f(64, "time horizon: decisions per env per rollout; the trace is cut "
-                      "and bootstrapped with V(next) there (the paper's 128 with 16 envs; "
-                      "docs/design.md)", ge=1, le=100_000)
-    stagger: bool = _f(True, "spread the environments over the episode's phases: each "
-                       "env's first episode ends at a random decision (ours; off: all envs "
-                       "run in step, as with the paper's settings)")
+    horizon: int = _f(128, "time horizon: decisions per env per rollout; the trace is cut "
+                      "and bootstrapped with V(next) there (the paper's Table I)",
+                      ge=1, le=100_000)
+    stagger: bool = _f(False, "spread the environments over the episode's phases: each "
+                       "env's first episode ends at a random decision (ours; for more envs "
+                       "with a shorter horizon, docs/design.md; off: all envs run in step)")
     batch_size: int = _f(1024, "minibatch size (agent-steps)", ge=1, le=10**7)
     epochs: int = _f(3, "passes over each rollout buffer", ge=1, le=1000)
     lr: float = _f(3e-4, "Adam learning rate (decays linearly to 1e-10)", ge=0.0, le=1.0)
