@@ -141,14 +141,14 @@ def train(args: argparse.Namespace) -> None:
     cfg = ck["config"] if ck else {
         "scenario": args.scenario, "seed": args.seed, "n_envs": args.n_envs,
         "horizon": args.horizon, "total_steps": args.total_steps, "critic": args.critic,
-        "scale": args.scale, "std_final": 0.05,
+        "scale": args.scale, "std_final": 0.05, "stagger": not args.no_stagger,
         "hidden": 256, "lr": 3e-4, "gamma": 0.99, "lmbda": 0.95, "clip": 0.2, "epochs": 3,
         "batch_size": 1024, "entropy": 0.01, "value_coef": 0.5, "max_grad_norm": 0.5,
         "decision_period": 5, "sim": args.sim}
     torch.manual_seed(cfg["seed"] + (ck["update"] if ck else 0))
     env = make_env(cfg["scenario"], cfg["n_envs"], decision_period=cfg["decision_period"],
                    seed=cfg["seed"] + (1000 * ck["update"] if ck else 0), compiled=cfg["sim"],
-                   stagger=True)
+                   stagger=cfg.get("stagger", True))
     F, M = env.n_followers, env.scenario.n_max
     actor, value, flat, policy_net = build(F, M, cfg["hidden"], cfg["critic"],
                                            cfg.get("scale", "state"))
@@ -388,6 +388,8 @@ def main() -> None:
                    help="central: MAPPO; local: IPPO")
     t.add_argument("--scale", choices=("state", "capped"), default="state",
                    help="state: TorchRL's state-dependent scale; capped: our std schedule")
+    t.add_argument("--no-stagger", action="store_true",
+                   help="all envs in step (the paper's layout; ours' default since ee75aa3)")
     t.add_argument("--sim", default="auto", help="simulator step: auto | compiled | eager")
     t.add_argument("--stop-after", type=int, default=None,
                    help="stop (with a checkpoint) once this many agent-steps are done")
