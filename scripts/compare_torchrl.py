@@ -354,8 +354,13 @@ def plot(args: argparse.Namespace) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    runs = [("ours (flatten PPO)", Path(args.ours) / "train_log.csv", "C0"),
-            ("TorchRL " + args.label, Path(args.torchrl) / "train_log.csv", "C3")]
+    ours = args.ours.split(",")
+    names = args.ours_labels.split(",") if args.ours_labels else [""] * len(ours)
+    if len(names) != len(ours):
+        raise SystemExit("plot: --ours-labels needs one label per --ours run")
+    runs = [(f"ours (flatten PPO{', ' + n if n else ''})", Path(o) / "train_log.csv", f"C{i}")
+            for i, (o, n) in enumerate(zip(ours, names, strict=True))]
+    runs.append(("TorchRL " + args.label, Path(args.torchrl) / "train_log.csv", "C3"))
     for ax, col, ylab in ((axes[0], "episode_formation_error", "episode formation error (m)"),
                           (axes[1], "episode_return", "episode return")):
         for label, path, color in runs:
@@ -405,7 +410,8 @@ def main() -> None:
     e.add_argument("--out", required=True)
     p = sub.add_parser("plot")
     p.add_argument("--torchrl", required=True)
-    p.add_argument("--ours", required=True)
+    p.add_argument("--ours", required=True, help="one or more resform runs, comma-separated")
+    p.add_argument("--ours-labels", help="a label per --ours run, comma-separated")
     p.add_argument("--label", default="MAPPO")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True)
