@@ -5,34 +5,18 @@ from __future__ import annotations
 
 import pytest
 import torch
+from test_checkpoint import TINY
 
 from resform.learning.config import PPOConfig
 from resform.learning.ppo import build_trainer
 from resform.simulation.core import SimParams, reset, reset_where, step
 from resform.simulation.scenario import load_scenario
 
-TINY = """
-name = "tiny"
-episode_steps = 20
-[formation]
-offsets = [[-0.5, 1.0, 0.0], [0.0, 1.0, 0.0], [0.5, 1.0, 0.0]]
-[leader]
-trajectories = [{ type = "circle" }, { type = "line_x" }]
-spawn = { kind = "ball", center = [0.0, 0.0, 1.0], radius = 0.5 }
-[followers]
-spawn = { kind = "ball", radius = 0.5 }
-[[attackers]]
-position = [0.0, 0.5, 1.0]
-range = 1.0
-targets = "all"
-jitter = [0.5, 0.5, 0.5]
-"""
-
 
 @pytest.fixture
 def tiny(tmp_path):
     p = tmp_path / "tiny.toml"
-    p.write_text(TINY)
+    p.write_text(TINY)  # the tiny scenario of the checkpoint tests: 3 followers, 20 steps
     return str(p)
 
 
