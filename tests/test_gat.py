@@ -239,7 +239,8 @@ def test_link_readout_reads_the_aggregate_before_the_sigmoid():
     torch.testing.assert_close(agg[0], net.encoder.w_v(nb[0, 0]))
     torch.testing.assert_close(out[0], torch.sigmoid(agg[0]) - 0.5)
     assert torch.equal(agg[1], torch.zeros_like(agg[1]))
-    assert torch.equal(out, net.encoder(so, nb, mask))
+    # The row subset changes the matmul's batch shape, so equal up to rounding only.
+    torch.testing.assert_close(out, net.encoder(so, nb, mask))
 
 
 def test_estimate_fusion_acts_on_the_estimate_as_if_linked():

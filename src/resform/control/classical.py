@@ -29,7 +29,7 @@ from abc import ABC, abstractmethod
 
 import torch
 
-from resform.simulation.core import ACTION_DIM
+from resform.simulation.core import ACTION_DIM, velocity_time_constant
 from resform.simulation.observation import Measurements, PolicyObservation
 from resform.simulation.scenario import Scenario
 
@@ -44,7 +44,7 @@ class AccelerationController(ABC):
 
     def __init__(self, scenario: Scenario, kp: float = KP, kv: float = KV) -> None:
         self.kp, self.kv = kp, kv
-        self.tau = scenario.dynamics.tau
+        self.tau = velocity_time_constant(scenario)  # to invert the velocity loop
         self.v_max = scenario.dynamics.v_max
 
     @abstractmethod

@@ -13,8 +13,11 @@ no clocks, no safety state, so each part is unit-tested alone (``tests/test_flig
   code -- ``under_attack`` (virtual jammers), ``measure`` and ``policy_observation`` from
   ``resform.simulation.observation`` on batch-1 NumPy arrays (that code is array-API
   generic; flying needs no torch), the configured formation (``offsets_all``, leader row 0),
-  ``comm_range`` and ``n_max = min(N - 1, policy n_max)``, the neighbour buffer zero-padded
-  (masked) to the ONNX model's ``n_max`` -- then the policy (one batch of all followers);
+  ``comm_range`` and ``n_max = min(N - 1, policy n_max)`` -- so any swarm flies any policy:
+  with more drones in range than the model's ``n_max`` the nearest ``n_max`` are kept (what
+  ``resform.learning.policies.fit_neighbour_buffer`` does in simulation), with fewer other
+  drones the buffer is zero-padded (masked) to the ONNX model's ``n_max``, the input of a
+  neighbourhood with fewer drones in range -- then the policy (one batch of all followers);
   ``action[:3] * v_max`` (the training ``v_max`` from the ONNX metadata) is the world
   velocity command, clipped per axis to ``limits.v_max``. The policy's yaw channel is not
   flown (the runtime holds each heading instead).
@@ -204,6 +207,8 @@ class FormationController:
         n = cfg.n_drones
         self.n = n
         self.f = n - 1
+        # measure() keeps the nearest n_meas in range: a swarm larger than the model's
+        # buffer is cut to it; a smaller one leaves masked zero rows after n_meas.
         self.n_meas = min(n - 1, policy.n_max)
         # NumPy arrays through the simulator's array-API observation code (no torch).
         self.offsets_all = np.asarray(cfg.offsets_all, dtype=np.float32)

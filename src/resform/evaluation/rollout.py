@@ -62,7 +62,8 @@ class Rollout:
     """Recorded episodes. Shapes (T steps, E episodes, F followers, N drones, A attackers):
     formation_error ``[T, E, F]``; collisions ``[T, E]``; attacked ``[T, E, F]`` bool;
     positions ``[T + 1, E, N, 3]`` (includes the spawn); attacker_pos ``[E, A, 3]``;
-    reward ``[T, E, F]``."""
+    reward ``[T, E, F]``; spoofed ``[T, E, F]`` bool (link up but carrying false leader
+    data; ``None`` in rollouts recorded before it existed)."""
 
     scenario: Scenario
     controller: str
@@ -73,6 +74,7 @@ class Rollout:
     positions: np.ndarray
     attacker_pos: np.ndarray
     reward: np.ndarray
+    spoofed: np.ndarray | None = None
 
     @property
     def dt(self) -> float:
@@ -140,6 +142,7 @@ def run_episodes(scenario: Scenario, controller: Controller, name: str, episodes
     col = np.zeros((T, E), np.int64)
     att = np.zeros((T, E, F), bool)
     rew = np.zeros((T, E, F), np.float32)
+    spf = np.zeros((T, E, F), bool)
     pos = np.zeros((T + 1, E, N, 3), np.float32)
     pos[0] = out.state.pos.numpy()
     for t in trange(T, desc=f"{name} on {scenario.name}", disable=not progress, unit="step",
@@ -151,5 +154,7 @@ def run_episodes(scenario: Scenario, controller: Controller, name: str, episodes
         col[t] = m["collisions"].numpy()
         att[t] = m["attacked"].numpy()
         rew[t] = out.reward.numpy()
+        spf[t] = m["spoofed"].numpy()
         pos[t + 1] = out.state.pos.numpy()
-    return Rollout(scenario, name, seed, ef, col, att, pos, out.state.attacker_pos.numpy(), rew)
+    return Rollout(scenario, name, seed, ef, col, att, pos, out.state.attacker_pos.numpy(), rew,
+                   spf)

@@ -4,6 +4,10 @@ A policy directory holds ``policy.safetensors`` (weights + metadata: algo, encod
 hidden) and, for shipped policies, ``meta.json`` (the command, seed, config and final
 metrics that produced it). A training run directory works too: its ``final/`` policy, or
 else its newest checkpoint.
+
+A policy runs on any swarm: :class:`PolicyController` fits the scenario's neighbour buffer
+to the one the policy was trained with (:func:`fit_neighbour_buffer`: the nearest rows
+kept, masked zero rows added), as the flight runtime does (``resform.deployment.formation``).
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from pathlib import Path
 import torch
 
 from resform.learning.checkpoint import CheckpointError, load_policy_file
+from resform.learning.encoders import FlattenEncoder
 from resform.learning.locate import (  # noqa: F401 - re-exported
     SHIPPED,
     resolve_policy_file,
@@ -20,7 +25,7 @@ from resform.learning.locate import (  # noqa: F401 - re-exported
     shipped_policy_names,
 )
 from resform.learning.networks import Actor
-from resform.simulation.observation import Measurements, PolicyObservation
+from resform.simulation.observation import OBS_NBR_DIM, Measurements, PolicyObservation
 from resform.simulation.scenario import Scenario
 
 
@@ -39,17 +44,62 @@ def load_actor(name_or_dir: str | Path) -> tuple[Actor, dict[str, str]]:
     return actor, meta
 
 
+def fit_neighbour_buffer(nbr_obs: torch.Tensor, nbr_mask: torch.Tensor,
+                         n_max: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The neighbour buffer cut or padded to ``n_max`` rows.
+
+    More rows than ``n_max``: the first ``n_max`` are kept. The buffer is sorted nearest
+    first and front-filled (``resform.simulation.observation.select_nearest``), so these are
+    the nearest neighbours, exactly the buffer a scenario with ``n_max`` rows gives.
+    Fewer: zero rows with a False mask are appended, which is what the buffer holds where
+    fewer neighbours are in range (padding rows are zero, ``docs/observation.md``), so a
+    policy trained with ``n_max`` sees the input it saw in training for a smaller
+    neighbourhood. Unchanged (the same tensors) when the sizes agree.
+
+    Shapes:
+        nbr_obs ``[..., M, D]``, nbr_mask ``[..., M]`` bool
+        -> ``[..., n_max, D]``, ``[..., n_max]`` bool.
+    """
+    m = nbr_obs.shape[-2]
+    if m == n_max:
+        return nbr_obs, nbr_mask
+    if m > n_max:
+        return nbr_obs[..., :n_max, :], nbr_mask[..., :n_max]
+    pad = n_max - m
+    nbr = torch.cat([nbr_obs, nbr_obs.new_zeros(*nbr_obs.shape[:-2], pad, nbr_obs.shape[-1])],
+                    dim=-2)
+    mask = torch.cat([nbr_mask, nbr_mask.new_zeros(*nbr_mask.shape[:-1], pad)], dim=-1)
+    return nbr, mask
+
+
+def actor_n_max(actor: Actor) -> int | None:
+    """The buffer size an actor's input is fixed to: the attention-free encoder's
+    ``n_max``; ``None`` for the attention encoders, which take any size."""
+    enc = actor.net.encoder
+    if isinstance(enc, FlattenEncoder):  # out_dim = n_max * (D_nbr + 1): rows and mask
+        return enc.out_dim // (OBS_NBR_DIM + 1)
+    return None
+
+
 class PolicyController:
     """Deterministic (mean) action of a trained actor; sees only the policy observation.
 
     The action is recomputed every ``decision_period`` calls and held in between, as in
     training. Call :meth:`reset` at the start of an episode.
+
+    ``n_max``: the neighbour-buffer size the actor is fed (:func:`fit_neighbour_buffer`,
+    the nearest kept, masked zero rows added), whatever the scenario's ``n_max``:
+    :func:`load_policy_controller` passes the size the policy was trained with, as the
+    flight runtime feeds it. ``None``: the attention-free encoder's fixed size, else the
+    scenario's buffer as it is (the attention encoders take any size).
     """
 
-    def __init__(self, actor: Actor, name: str = "policy", decision_period: int = 1) -> None:
+    def __init__(self, actor: Actor, name: str = "policy", decision_period: int = 1,
+                 n_max: int | None = None) -> None:
         self.actor = actor
         self.name = name
         self.decision_period = max(1, int(decision_period))
+        self.n_max = n_max if n_max is not None else actor_n_max(actor)
         self._calls = 0
         self._held: torch.Tensor | None = None
 
@@ -59,18 +109,23 @@ class PolicyController:
 
     @torch.no_grad()
     def __call__(self, meas: Measurements, obs: PolicyObservation) -> torch.Tensor:
+        """Shapes: ``obs`` self ``[B, F, 10]``, nbr ``[B, F, M, 6]``, mask ``[B, F, M]``
+        (any M) -> action ``[B, F, 4]``."""
         if self._held is None or self._calls % self.decision_period == 0:
-            self._held = self.actor(obs.self_obs, obs.nbr_obs, obs.nbr_mask)
+            nbr, mask = obs.nbr_obs, obs.nbr_mask
+            if self.n_max is not None:
+                nbr, mask = fit_neighbour_buffer(nbr, mask, self.n_max)
+            self._held = self.actor(obs.self_obs, nbr, mask)
         self._calls += 1
         return self._held
 
 
 def load_policy_controller(name: str, scenario: Scenario,
                            policy_dir: str | Path | None = None) -> PolicyController:
+    """The policy ``name`` (or the one in ``policy_dir``) as a controller for ``scenario``,
+    any swarm size: its neighbour buffer is fitted to the policy's training ``n_max``
+    (:class:`PolicyController`). ``scenario`` is not needed for that (the buffer is fitted
+    at every call) and is kept for the callers."""
     actor, meta = load_actor(policy_dir if policy_dir is not None else name)
-    n_max = int(meta["n_max"])
-    if meta["encoder"] in ("flatten", "mlp") and n_max != scenario.n_max:
-        raise CheckpointError(
-            f"policy '{name}' (attention-free) was trained with n_max = {n_max}; the scenario "
-            f"'{scenario.name}' has n_max = {scenario.n_max}")
-    return PolicyController(actor, name, int(meta.get("decision_period", "1")))
+    return PolicyController(actor, name, int(meta.get("decision_period", "1")),
+                            n_max=int(meta["n_max"]))

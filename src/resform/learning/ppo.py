@@ -436,7 +436,8 @@ class Trainer:
         restore_optimizer(self.opt, resume, info["optimizer"])
         self.sim_gen.set_state(resume["rng.sim"])
         self.sample_gen.set_state(resume["rng.sample"])
-        self.out, self.ep_return, self.ep_error, self.ep_attacked = restore_rollout_state(resume)
+        self.out, self.ep_return, self.ep_error, self.ep_attacked = restore_rollout_state(
+            resume, self.params)
         B = self.ep_return.shape[0]
         T = self.params.scenario.episode_steps
         # checkpoints written before staggered episodes hold one step count for all envs

@@ -32,7 +32,7 @@ from resform.learning.checkpoint import (
     save_checkpoint,
 )
 from resform.learning.config import ConfigError, TrainConfig, config_to_dict, saved_config_from_dict
-from resform.simulation.core import SimState, StepOutput
+from resform.simulation.core import SimParams, SimState, StepOutput, reset
 from resform.simulation.observation import PolicyObservation
 
 
@@ -178,11 +178,23 @@ def rollout_state_tensors(out: StepOutput, ep_return: torch.Tensor, ep_error: to
     return t
 
 
-def restore_rollout_state(resume: dict[str, torch.Tensor]
+def restore_rollout_state(resume: dict[str, torch.Tensor], params: SimParams | None = None
                           ) -> tuple[StepOutput, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Inverse of :func:`rollout_state_tensors`. Measurements, reward and metrics of the last
-    step are not needed to continue a rollout and are left empty."""
-    state = SimState(**{k: resume[f"sim.{k}"] for k in SimState._fields})
+    step are not needed to continue a rollout and are left empty.
+
+    A file written before the threat, sensing and actuation state existed lacks those
+    fields; with ``params`` they are taken from a fresh reset (for a scenario that uses
+    none of those mechanisms they are empty tensors, so the resume is exact), without it
+    that is a ``ValueError`` naming them."""
+    missing = [k for k in SimState._fields if f"sim.{k}" not in resume]
+    fields = {k: resume[f"sim.{k}"] for k in SimState._fields if k not in missing}
+    if missing:
+        if params is None or "pos" in missing:
+            raise ValueError(f"resume file: missing simulator fields {missing}")
+        fresh = reset(params, fields["pos"].shape[0], torch.Generator().manual_seed(0)).state
+        fields.update({k: getattr(fresh, k) for k in missing})
+    state = SimState(**fields)
     obs = PolicyObservation(**{k: resume[f"obs.{k}"] for k in PolicyObservation._fields})
     out = StepOutput(state, None, obs, None, None, {})  # type: ignore[arg-type]
     return out, resume["ep.return"], resume["ep.error"], resume["ep.attacked"]

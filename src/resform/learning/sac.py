@@ -263,7 +263,8 @@ class SACTrainer:
         self.sim_gen.set_state(resume["rng.sim"])
         self.sample_gen.set_state(resume["rng.sample"])
         self.buffer = {k: resume[f"buf.{k}"].clone() for k in _KEYS}
-        self.out, self.ep_return, self.ep_error, self.ep_attacked = restore_rollout_state(resume)
+        self.out, self.ep_return, self.ep_error, self.ep_attacked = restore_rollout_state(
+            resume, self.params)
         for k in ("size", "ptr", "sim_steps", "grad_updates", "ep_len"):
             setattr(self, k, int(info[k]))
         self.credit = float(info["credit"])

@@ -29,6 +29,7 @@ from typing import NamedTuple
 
 import torch
 
+from resform.simulation import quadrotor, rng, threats
 from resform.simulation.observation import (
     Measurements,
     PolicyObservation,
@@ -36,9 +37,9 @@ from resform.simulation.observation import (
     measure,
     pairwise_distance,
     policy_observation,
-    under_attack,
 )
 from resform.simulation.scenario import Scenario, SpawnRegion
+from resform.simulation.threats import ThreatParams
 from resform.simulation.trajectories import reference_table
 
 ACTION_DIM = 4  # velocity command (3, normalised to [-1, 1] per axis) + yaw rate (1)
@@ -47,9 +48,18 @@ ACTION_DIM = 4  # velocity command (3, normalised to [-1, 1] per axis) + yaw rat
 class SimState(NamedTuple):
     """Simulator state. Shapes: pos, vel ``[B, N, 3]``; yaw ``[B, N]``; step ``[B]`` long;
     traj ``[B]`` long (index into the scenario's trajectory list); origin ``[B, 3]``
-    (the leader's spawn, where its reference starts); attacker_pos ``[B, A, 3]``;
-    leader_acc ``[B, 3]`` (last applied leader acceleration); attacker_targets
-    ``[B, A, F]`` bool (whom each attacker can jam in this episode)."""
+    (the leader's spawn, where its reference starts); attacker_pos ``[B, A, 3]`` (now;
+    moving attackers move); leader_acc ``[B, 3]`` (last applied leader acceleration);
+    attacker_targets ``[B, A, F]`` bool (whom each attacker can attack in this episode).
+
+    The later mechanisms' state; each is empty (a zero-size axis) when the scenario does
+    not use the mechanism: key ``[B]`` int64, attacker_on ``[B, A]``, link_bad ``[B, F]``
+    (:class:`~resform.simulation.threats.ThreatState`); past ``[B, D + 1, N, 6]`` the
+    last D + 1 states' positions and velocities, newest first, and past_leader_acc
+    ``[B, D + 1, 3]`` (sensing delay D); cmd_queue ``[B, K, F, 4]`` the actions not yet
+    applied, newest first (command delay K); last_cmd ``[B, F, 3]`` the last applied
+    velocity command (rate limit); body ``[B, N, Q]`` the quadrotor's attitude, body
+    rates and motor state (``dynamics.model = "quadrotor"``)."""
 
     pos: torch.Tensor
     vel: torch.Tensor
@@ -60,6 +70,14 @@ class SimState(NamedTuple):
     attacker_pos: torch.Tensor
     leader_acc: torch.Tensor
     attacker_targets: torch.Tensor
+    key: torch.Tensor
+    attacker_on: torch.Tensor
+    link_bad: torch.Tensor
+    past: torch.Tensor
+    past_leader_acc: torch.Tensor
+    cmd_queue: torch.Tensor
+    last_cmd: torch.Tensor
+    body: torch.Tensor
 
 
 class StepOutput(NamedTuple):
@@ -90,6 +108,9 @@ class SimParams:
     attacker_target_prob: torch.Tensor  # [A] probability a listed target is jammable
     pair_upper: torch.Tensor  # [N, N] bool, i < j
     device: torch.device
+    threats: ThreatParams | None = field(default=None, compare=False)
+    # The rigid-body model's parameters (``dynamics.model = "quadrotor"``), else None.
+    quad: quadrotor.QuadrotorParams | None = field(default=None, compare=False)
     # Cached constant masks (built in __post_init__ when not given), so that no step
     # rebuilds them: not_self [N, N] bool (i != j); follower_self [F, N] bool (j == i + 1).
     not_self: torch.Tensor | None = field(default=None, compare=False)
@@ -103,6 +124,10 @@ class SimParams:
                                ~torch.eye(N, dtype=torch.bool, device=dev))
         if self.follower_self is None:
             object.__setattr__(self, "follower_self", follower_self_mask(N - 1, dev))
+        if self.threats is None:
+            object.__setattr__(self, "threats", ThreatParams.from_scenario(self.scenario, dev))
+        if self.quad is None and self.scenario.dynamics.model == "quadrotor":
+            object.__setattr__(self, "quad", quadrotor_params(self.scenario))
 
     @staticmethod
     def from_scenario(scen: Scenario, device: str | torch.device = "cpu") -> SimParams:
@@ -134,6 +159,40 @@ class SimParams:
             pair_upper=torch.triu(torch.ones(N, N, dtype=torch.bool), diagonal=1).to(dev),
             device=dev,
         )
+
+
+def quadrotor_params(scen: Scenario) -> quadrotor.QuadrotorParams:
+    """The rigid-body parameters of ``dynamics.preset`` with the scenario's acceleration
+    limit, lowered to what the airframe reaches in every direction
+    (:func:`~resform.simulation.quadrotor.feasible_accel`); the preset's velocity gain is
+    kept (``docs/dynamics.md``)."""
+    qp = quadrotor.preset(scen.dynamics.preset)
+    return quadrotor.for_point_mass(qp, min(scen.dynamics.accel_max,
+                                            quadrotor.feasible_accel(qp)))
+
+
+def velocity_time_constant(scen: Scenario) -> float:
+    """The time constant (s) of the followers' velocity loop: ``dynamics.tau`` for the
+    point mass, ``1 / k_vel`` of the rigid body's outer loop (its attitude lag comes on
+    top). Controllers that turn a desired acceleration into a velocity command use it."""
+    if scen.dynamics.model == "quadrotor":
+        return 1.0 / quadrotor_params(scen).k_vel
+    return scen.dynamics.tau
+
+
+# body [B, N, 12]: quat (w, x, y, z) | omega (3, body) | thrust | torque (3) | yaw_ref
+BODY_DIM = 12
+
+
+def _unpack_body(state: SimState) -> quadrotor.QuadState:
+    b = state.body
+    return quadrotor.QuadState(state.pos, state.vel, b[..., 0:4], b[..., 4:7], b[..., 7],
+                               b[..., 8:11], b[..., 11])
+
+
+def _pack_body(q: quadrotor.QuadState) -> torch.Tensor:
+    return torch.cat([q.quat, q.omega, q.thrust[..., None], q.torque, q.yaw_ref[..., None]],
+                     dim=-1)
 
 
 def _sample_ball(n: int, radius: float, gen: torch.Generator) -> torch.Tensor:
@@ -182,9 +241,12 @@ def reset(params: SimParams, batch: int, gen: torch.Generator,
     draw = torch.rand(batch, A, F, generator=gen).to(dev)
     prob = params.attacker_target_prob.reshape(A, 1)
     targets = params.attacker_targets & (draw < prob)
+    noisy = bool(scen.sensing.position_noise or scen.sensing.velocity_noise)
+    ts = threats.initial_state(params.threats, batch, F, gen, dev, need_key=noisy)
+    vel = torch.zeros(batch, N, 3, device=dev)
     state = SimState(
         pos=pos.to(dev),
-        vel=torch.zeros(batch, N, 3, device=dev),
+        vel=vel,
         yaw=torch.zeros(batch, N, device=dev),
         step=torch.zeros(batch, dtype=torch.long, device=dev),
         traj=traj.to(dev),
@@ -192,9 +254,23 @@ def reset(params: SimParams, batch: int, gen: torch.Generator,
         attacker_pos=(params.attacker_base + jitter.to(dev) * params.attacker_jitter),
         leader_acc=torch.zeros(batch, 3, device=dev),
         attacker_targets=targets,
+        key=ts.key, attacker_on=ts.attacker_on, link_bad=ts.link_bad,
+        past=torch.zeros(batch, 0, N, 6, device=dev),
+        past_leader_acc=torch.zeros(batch, 0, 3, device=dev),
+        cmd_queue=torch.zeros(batch, scen.actuation.delay, F, ACTION_DIM, device=dev),
+        last_cmd=torch.zeros(batch, F if scen.actuation.rate_limit else 0, 3, device=dev),
+        body=torch.zeros(batch, N, 0, device=dev),
     )
+    if params.quad is not None:  # level, at rest, motors at hover thrust
+        state = state._replace(body=_pack_body(quadrotor.hover_state(params.quad, state.pos,
+                                                                     state.yaw)))
     _, _, acc_ref = leader_reference(params, state)
     state = state._replace(leader_acc=acc_ref)
+    D = scen.sensing.delay
+    if D:  # the history starts as D + 1 copies of the spawn
+        kin = torch.cat([state.pos, state.vel], dim=-1)
+        state = state._replace(past=kin[:, None].expand(batch, D + 1, N, 6).clone(),
+                               past_leader_acc=acc_ref[:, None].expand(batch, D + 1, 3).clone())
     meas, obs, reward, metrics = _observe(params, state, torch.zeros(batch, F, 3, device=dev))
     return StepOutput(state, meas, obs, torch.zeros_like(reward),
                       torch.zeros(batch, dtype=torch.bool, device=dev), metrics)
@@ -252,12 +328,17 @@ def _observe(params: SimParams, state: SimState, follower_acc: torch.Tensor,
              select: str = "sort"):
     """Measurements, observation, reward and metrics of ``state`` (after a transition)."""
     scen = params.scenario
-    pos, vel = state.pos, state.vel
+    tp = params.threats
+    pos = state.pos
     dist = pairwise_distance(pos)
-    attacked = under_attack(pos[:, 1:], state.attacker_pos, params.attacker_range,
-                            state.attacker_targets)
-    meas = measure(pos, vel, state.leader_acc, ~attacked, params.offsets_all, scen.comm_range,
-                   scen.n_max, dist=dist, self_mask=params.follower_self, select=select)
+    ts = threats.ThreatState(state.key, state.attacker_on, state.link_bad)
+    link = threats.link_state(tp, ts, pos[:, 1:], state.attacker_pos, params.attacker_range,
+                              state.attacker_targets, state.step, scen.dt)
+    pos_m, vel_m, acc_m, dist_m = _sensed(params, state, dist)
+    meas = measure(pos_m, vel_m, acc_m, link.link_up, params.offsets_all, scen.comm_range,
+                   scen.n_max, dist=dist_m, self_mask=params.follower_self, select=select)
+    if tp.spoof:
+        meas = _spoof(params, state, meas, link, pos_m[:, 0])
     obs = policy_observation(meas)
 
     # Formation error of eq. formationobj: e_i = p_i - p_1 - p*_1i (true state, not sensed).
@@ -276,10 +357,51 @@ def _observe(params: SimParams, state: SimState, follower_acc: torch.Tensor,
     metrics = {
         "formation_error": err,
         "collisions": collisions,
-        "attacked": attacked,
+        "attacked": ~link.link_up,
+        "spoofed": link.spoofed,
+        "messages_cut": link.messages_cut,
         "leader_error": torch.linalg.vector_norm(pos[:, 0] - p_ref, dim=-1),
     }
     return meas, obs, reward, metrics
+
+
+def _sensed(params: SimParams, state: SimState, dist: torch.Tensor):
+    """The positions, velocities, leader acceleration and distances the followers measure:
+    the state of ``sensing.delay`` steps ago, plus Gaussian noise (``[sensing]``). With
+    neither, the true ones (and the distances already computed)."""
+    sens = params.scenario.sensing
+    pos, vel, acc = state.pos, state.vel, state.leader_acc
+    if sens.delay:
+        old = state.past[:, sens.delay]
+        pos, vel, acc = old[..., 0:3], old[..., 3:6], state.past_leader_acc[:, sens.delay]
+    if sens.position_noise:
+        pos = pos + sens.position_noise * rng.normal(state.key, state.step, pos.shape[1:],
+                                                     "position_noise")
+    if sens.velocity_noise:
+        vel = vel + sens.velocity_noise * rng.normal(state.key, state.step, vel.shape[1:],
+                                                     "velocity_noise")
+    exact = not (sens.delay or sens.position_noise)
+    return pos, vel, acc, dist if exact else None
+
+
+def _spoof(params: SimParams, state: SimState, meas: Measurements,
+           link: threats.LinkState, leader_pos_m: torch.Tensor) -> Measurements:
+    """The leader data a spoofed follower receives instead of the true (sensed) one: biased,
+    or replayed from the leader's reference of ``replay_delay`` earlier; flag still up."""
+    rel = meas.leader_rel - link.fake_position_bias
+    lvel = meas.leader_vel + link.fake_velocity_bias
+    lacc = meas.leader_acc
+    if params.threats.replay:
+        T = params.ref_table.shape[1] - 1
+        rep = link.replay_step >= 0  # [B, F]
+        ref = params.ref_table[state.traj[:, None], link.replay_step.clamp(0, T)]  # [B, F, 9]
+        p_i = meas.leader_rel + leader_pos_m[:, None]  # p_i as sensed (link up where spoofed)
+        r3 = rep[..., None]
+        rel = torch.where(r3, p_i - state.origin[:, None] - ref[..., 0:3]
+                          - link.fake_position_bias, rel)
+        lvel = torch.where(r3, ref[..., 3:6] + link.fake_velocity_bias, lvel)
+        lacc = torch.where(r3, ref[..., 6:9], lacc)
+    return meas._replace(leader_rel=rel, leader_vel=lvel, leader_acc=lacc)
 
 
 def link_truth(params: SimParams, state: SimState,
@@ -329,17 +451,48 @@ def _step_impl(params: SimParams, state: SimState, action: torch.Tensor,
     dt = scen.dt
     p_ref, v_ref, a_ref = leader_reference(params, state)
     lp, lv = state.pos[:, 0], state.vel[:, 0]
+    qp = params.quad
+    accel_max = dyn.accel_max if qp is None else qp.accel_max
     leader_acc = _clip_norm(a_ref - scen.leader_kv * (lv - v_ref) - scen.leader_kp * (lp - p_ref),
-                            dyn.accel_max)
-    v_cmd, yaw_rate = follower_command(params, action)
-    foll_acc = _clip_norm((v_cmd - state.vel[:, 1:]) / dyn.tau, dyn.accel_max)
-    acc = torch.cat([leader_acc.unsqueeze(1), foll_acc], dim=1)
-    vel = state.vel + acc * dt
-    pos = state.pos + vel * dt
-    yaw_f = torch.remainder(state.yaw[:, 1:] + yaw_rate * dt + torch.pi, 2 * torch.pi) - torch.pi
-    yaw = torch.cat([state.yaw[:, :1], yaw_f], dim=1)
-    new = SimState(pos, vel, yaw, state.step + 1, state.traj, state.origin, state.attacker_pos,
-                   leader_acc, state.attacker_targets)
+                            accel_max)
+    applied, cmd_queue = action, state.cmd_queue
+    if scen.actuation.delay:  # the oldest queued action acts now; this one waits
+        applied = cmd_queue[:, -1]
+        cmd_queue = torch.cat([action[:, None], cmd_queue[:, :-1]], dim=1)
+    v_cmd, yaw_rate = follower_command(params, applied)
+    last_cmd = state.last_cmd
+    if scen.actuation.rate_limit:  # per axis, at most rate_limit x dt per step
+        dv = scen.actuation.rate_limit * dt
+        v_cmd = last_cmd + (v_cmd - last_cmd).clamp(-dv, dv)
+        last_cmd = v_cmd
+    body = state.body
+    if qp is None:  # point mass: the velocity loop's acceleration acts at once
+        foll_acc = _clip_norm((v_cmd - state.vel[:, 1:]) / dyn.tau, dyn.accel_max)
+        acc = torch.cat([leader_acc.unsqueeze(1), foll_acc], dim=1)
+        vel = state.vel + acc * dt
+        pos = state.pos + vel * dt
+        yaw_f = torch.remainder(state.yaw[:, 1:] + yaw_rate * dt + torch.pi,
+                                2 * torch.pi) - torch.pi
+        yaw = torch.cat([state.yaw[:, :1], yaw_f], dim=1)
+    else:  # rigid body: the same desired accelerations go through attitude and motors
+        foll_acc = quadrotor.velocity_loop(qp, v_cmd, state.vel[:, 1:])
+        acc_des = torch.cat([leader_acc.unsqueeze(1), foll_acc], dim=1)
+        rates = torch.cat([torch.zeros_like(yaw_rate[:, :1]), yaw_rate], dim=1)
+        q1 = quadrotor.step(qp, _unpack_body(state), acc_des, rates, dt)
+        pos, vel, yaw, body = q1.pos, q1.vel, quadrotor.yaw_of(q1.quat), _pack_body(q1)
+        leader_acc = (vel[:, 0] - state.vel[:, 0]) / dt  # what the leader really did
+    tp = params.threats
+    step_new = state.step + 1
+    ts = threats.advance(tp, threats.ThreatState(state.key, state.attacker_on, state.link_bad),
+                         step_new)
+    past, past_acc = state.past, state.past_leader_acc
+    if scen.sensing.delay:  # newest first; the oldest falls out
+        past = torch.cat([torch.cat([pos, vel], dim=-1)[:, None], past[:, :-1]], dim=1)
+        past_acc = torch.cat([leader_acc[:, None], past_acc[:, :-1]], dim=1)
+    new = SimState(pos, vel, yaw, step_new, state.traj, state.origin,
+                   threats.move_attackers(tp, state.attacker_pos, state.step), leader_acc,
+                   state.attacker_targets, ts.key, ts.attacker_on, ts.link_bad, past, past_acc,
+                   cmd_queue, last_cmd, body)
     meas, obs, reward, metrics = _observe(params, new, foll_acc, select)
     done = new.step >= scen.episode_steps
     return StepOutput(new, meas, obs, reward, done, metrics)

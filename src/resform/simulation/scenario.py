@@ -19,15 +19,16 @@ import tomllib
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, model_validator
 
-from resform.simulation import schema
+from resform.simulation import formations, schema
 from resform.simulation.schema import TRAJECTORY_TYPES, UNSET, FieldError, Table
 
-__all__ = ["TRAJECTORY_TYPES", "Attacker", "Dynamics", "Scenario", "ScenarioError", "SpawnRegion",
-           "Trajectory", "load_scenario", "scenario_to_dict", "validate_scenario_dict"]
+__all__ = ["TRAJECTORY_TYPES", "Actuation", "Attacker", "Bursts", "Duty", "Dynamics", "LinkLoss",
+           "Scenario", "ScenarioError", "Sensing", "SpawnRegion", "Trajectory", "load_scenario",
+           "scenario_to_dict", "validate_scenario_dict"]
 BUILTIN_MISSIONS = (
     "circle-no-attack",
     "circle",
@@ -37,6 +38,11 @@ BUILTIN_MISSIONS = (
     "figure-eight",
     "lemniscate",
 )
+#: The drone models (docs/dynamics.md) and the quadrotor's parameter presets.
+DYNAMICS_MODELS = ("point-mass", "quadrotor")
+QUADROTOR_PRESETS = ("tello", "crazyflie")
+#: Largest measurement or command delay, in steps (a ring buffer of this many states).
+MAX_DELAY_STEPS = 100
 #: Built-in training scenarios (docs/scenarios.md).
 TRAINING_SCENARIOS = ("train", "train-tilt", "train-tilt30")
 
@@ -61,22 +67,103 @@ class SpawnRegion:
     radius: float = 0.0
 
 
+Vec3 = tuple[float, float, float]
+ZERO3: Vec3 = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Duty:
+    """A deterministic on/off cycle: on for ``on`` x ``period`` seconds of every ``period``,
+    shifted by ``phase`` seconds."""
+
+    period: float
+    on: float
+    phase: float = 0.0
+
+
+@dataclass(frozen=True)
+class Bursts:
+    """Random on/off bursts: a two-state Markov chain with mean dwell times (s) ``mean_on``
+    and ``mean_off`` (per-step switch probabilities dt / mean)."""
+
+    mean_on: float
+    mean_off: float
+
+
 @dataclass(frozen=True)
 class Attacker:
-    """A ground DoS jammer: followers in ``targets`` within ``range`` of it lose the leader link.
+    """A ground attacker near the formation (``docs/scenarios.md``, "Attack models").
+
+    ``kind="dos"`` (the paper's jammer): followers in ``targets`` within ``range`` lose the
+    leader link (eq. "dos"). ``kind="spoof"`` (false-data injection): their leader link stays
+    up but delivers the leader's state plus ``bias`` + ``bias_rate`` x (t - start) on the
+    position and ``velocity_bias`` on the velocity, or, with ``replay_delay`` > 0, the
+    leader's state of ``replay_delay`` seconds earlier.
 
     ``targets`` holds follower indices (0-based over followers, so follower F2 of the paper
     is 0) or is ``None`` for every follower. ``jitter`` is the half-extent of a uniform box
     the position is re-drawn in at every reset (0 keeps it fixed); training uses it so the
     attack is seen often (PAPER-NOTES section 1). ``target_probability``: at every reset each
-    listed target is jammable in that episode with this probability (1 = always).
+    listed target is attackable in that episode with this probability (1 = always).
+    ``trajectory``: the attacker moves along this path (relative to ``position``, a leader
+    trajectory type). It acts from ``start`` to ``stop`` seconds (``None``: to the end),
+    and, within that window, only in the on-phases of ``duty`` or ``bursts`` when given.
+    ``jam_messages``: it also cuts follower-to-follower messages in its range (for
+    controllers that use them; neighbour sensing is never jammed).
     """
 
-    position: tuple[float, float, float]
+    position: Vec3
     range: float
     targets: tuple[int, ...] | None
-    jitter: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    jitter: Vec3 = ZERO3
     target_probability: float = 1.0
+    kind: str = "dos"
+    trajectory: Trajectory | None = None
+    start: float = 0.0
+    stop: float | None = None
+    duty: Duty | None = None
+    bursts: Bursts | None = None
+    jam_messages: bool = False
+    bias: Vec3 = ZERO3
+    bias_rate: Vec3 = ZERO3
+    velocity_bias: Vec3 = ZERO3
+    replay_delay: float = 0.0
+
+
+@dataclass(frozen=True)
+class LinkLoss:
+    """Random loss of each follower's leader packets, independently per follower and step.
+
+    ``model="bernoulli"``: lost with probability ``loss_good`` every step. ``model=
+    "gilbert-elliott"``: a two-state chain per follower, good -> bad with probability
+    ``p_enter_bad`` per step, bad -> good with ``p_leave_bad``; a packet is lost with
+    probability ``loss_good`` in the good state and ``loss_bad`` in the bad one.
+    """
+
+    model: str = "bernoulli"
+    loss_good: float = 0.0
+    loss_bad: float = 1.0
+    p_enter_bad: float = 0.0
+    p_leave_bad: float = 1.0
+
+
+@dataclass(frozen=True)
+class Sensing:
+    """Measurement imperfections: Gaussian noise (sigma) on every measured position (m)
+    and velocity (m/s), and a delay in steps of everything a follower measures."""
+
+    position_noise: float = 0.0
+    velocity_noise: float = 0.0
+    delay: int = 0
+
+
+@dataclass(frozen=True)
+class Actuation:
+    """Command imperfections: a delay in steps before a command acts, and a rate limit on
+    the velocity command (m/s^2, per axis; ``None``: none)."""
+
+    delay: int = 0
+    rate_limit: float | None = None
 
 
 @dataclass(frozen=True)
@@ -95,6 +182,10 @@ class Dynamics:
     high-bandwidth inner loop tracking a velocity command with time constant ``tau``:
     p'' = clip((v_cmd - v) / tau, |.| <= accel_max). Commands are clipped per axis to
     ``v_max`` and the yaw rate to ``yaw_rate_max``.
+
+    ``model="quadrotor"``: a rigid-body quadrotor with a cascaded velocity -> attitude ->
+    rate controller (``resform.simulation.quadrotor``) with the ``preset`` drone's
+    parameters ("tello" or "crazyflie"), taking the same commands.
     """
 
     tau: float = 0.1
@@ -102,6 +193,8 @@ class Dynamics:
     v_max: float = 3.0
     yaw_rate_max: float = 1.5
     mass: float = 0.087
+    model: str = "point-mass"
+    preset: str = "tello"
 
 
 @dataclass(frozen=True)
@@ -125,6 +218,9 @@ class Scenario:
     leader_kp: float = 6.0
     leader_kv: float = 5.0
     dynamics: Dynamics = Dynamics()
+    link_loss: LinkLoss | None = None
+    sensing: Sensing = Sensing()
+    actuation: Actuation = Actuation()
     description: str = ""
 
     @property
@@ -144,7 +240,18 @@ class Scenario:
 
 
 class _Formation(Table):
-    offsets: Annotated[schema.Offsets, Field(min_length=1)]
+    offsets: Annotated[schema.Offsets, Field(min_length=1)] = UNSET
+    shape: formations.FormationShape = UNSET
+
+    @model_validator(mode="after")
+    def _one_source(self) -> _Formation:
+        if self.has("offsets") == self.has("shape"):
+            raise schema.invalid("give exactly one of 'offsets' (a list of slots) or 'shape' "
+                                 "(a parametric formation, docs/scenarios.md)", ".offsets")
+        return self
+
+    def slots(self) -> tuple[tuple[float, float, float], ...]:
+        return tuple(self.shape.offsets()) if self.has("shape") else tuple(self.offsets)
 
 
 class _Leader(Table):
@@ -166,9 +273,79 @@ class _Followers(Table):
     spawn: schema.SpawnTable = UNSET
 
 
+class _Duty(Table):
+    period: schema.Positive
+    on: schema.Fraction
+    phase: schema.NonNegative = 0.0
+
+
+class _Bursts(Table):
+    mean_on: schema.Positive
+    mean_off: schema.Positive
+
+
+#: Fields that only a spoofing attacker takes.
+SPOOF_FIELDS = ("bias", "bias_rate", "velocity_bias", "replay_delay")
+
+
 class _Attacker(schema.AttackerTable):
-    jitter: schema.NonNegativeVec3 = (0.0, 0.0, 0.0)
+    kind: Literal["dos", "spoof"] = "dos"
+    jitter: schema.NonNegativeVec3 = ZERO3
     target_probability: schema.Fraction = 1.0
+    trajectory: schema.TrajectoryTable = UNSET
+    start: schema.NonNegative = 0.0
+    stop: schema.Positive = UNSET
+    duty: _Duty = UNSET
+    bursts: _Bursts = UNSET
+    jam_messages: schema.Flag = False
+    bias: schema.Vec3 = ZERO3
+    bias_rate: schema.Vec3 = ZERO3
+    velocity_bias: schema.Vec3 = ZERO3
+    replay_delay: schema.NonNegative = 0.0
+
+    @model_validator(mode="after")
+    def _consistent(self) -> _Attacker:
+        if self.has("duty") and self.has("bursts"):
+            raise schema.invalid("give at most one of 'duty' (a fixed cycle) or 'bursts' "
+                                 "(random)", ".bursts")
+        if self.has("stop") and self.stop <= self.start:
+            raise schema.invalid(f"must be > start ({self.start}), got {self.stop}", ".stop")
+        if self.kind == "dos":
+            for f in SPOOF_FIELDS:
+                if self.has(f):
+                    raise schema.invalid('only a spoofing attacker (kind = "spoof") takes '
+                                         "this field", f".{f}")
+        elif not any(self.has(f) for f in SPOOF_FIELDS):
+            raise schema.invalid("a spoofing attacker needs at least one of "
+                                 f"{', '.join(SPOOF_FIELDS)}", ".kind")
+        return self
+
+
+class _Bernoulli(Table):
+    model: Literal["bernoulli"]
+    p: schema.Fraction
+
+
+class _GilbertElliott(Table):
+    model: Literal["gilbert-elliott"]
+    p_enter_bad: schema.Fraction
+    p_leave_bad: schema.Fraction
+    loss_good: Annotated[schema.Number, Field(ge=0.0, le=1.0)] = 0.0
+    loss_bad: schema.Fraction = 1.0
+
+
+_LinkLossTable = Annotated[_Bernoulli | _GilbertElliott, Field(discriminator="model")]
+
+
+class _Sensing(Table):
+    position_noise: schema.NonNegative = 0.0
+    velocity_noise: schema.NonNegative = 0.0
+    delay: Annotated[schema.Integer, Field(ge=0, le=MAX_DELAY_STEPS)] = 0
+
+
+class _Actuation(Table):
+    delay: Annotated[schema.Integer, Field(ge=0, le=MAX_DELAY_STEPS)] = 0
+    rate_limit: schema.Positive = UNSET
 
 
 class _Reward(Table):
@@ -177,11 +354,20 @@ class _Reward(Table):
 
 
 class _Dynamics(Table):
+    model: Literal[DYNAMICS_MODELS] = UNSET
+    preset: Literal[QUADROTOR_PRESETS] = UNSET
     tau: schema.Positive = UNSET
     accel_max: schema.Positive = UNSET
     v_max: schema.Positive = UNSET
     yaw_rate_max: schema.Positive = UNSET
     mass: schema.Positive = UNSET
+
+    @model_validator(mode="after")
+    def _preset_needs_quadrotor(self) -> _Dynamics:
+        if self.has("preset") and self.model != "quadrotor":
+            raise schema.invalid('only the quadrotor model (model = "quadrotor") takes a '
+                                 "preset", ".preset")
+        return self
 
 
 class _ScenarioFile(Table):
@@ -199,6 +385,9 @@ class _ScenarioFile(Table):
     attackers: list[_Attacker] = []
     reward: _Reward = _Reward()
     dynamics: _Dynamics = _Dynamics()
+    link_loss: _LinkLossTable = UNSET
+    sensing: _Sensing = _Sensing()
+    actuation: _Actuation = _Actuation()
 
 
 def _spawn(t: schema.BoxSpawn | schema.BallSpawn) -> SpawnRegion:
@@ -207,18 +396,36 @@ def _spawn(t: schema.BoxSpawn | schema.BallSpawn) -> SpawnRegion:
     return SpawnRegion("ball", center=t.center, radius=t.radius)
 
 
+def _attacker(a: _Attacker) -> Attacker:
+    return Attacker(
+        a.position, a.range, None if a.targets is None else tuple(sorted(set(a.targets))),
+        a.jitter, a.target_probability, kind=a.kind,
+        trajectory=Trajectory(a.trajectory.type, a.trajectory.params())
+        if a.has("trajectory") else None,
+        start=a.start, stop=a.stop if a.has("stop") else None,
+        duty=Duty(a.duty.period, a.duty.on, a.duty.phase) if a.has("duty") else None,
+        bursts=Bursts(a.bursts.mean_on, a.bursts.mean_off) if a.has("bursts") else None,
+        jam_messages=a.jam_messages, bias=a.bias, bias_rate=a.bias_rate,
+        velocity_bias=a.velocity_bias, replay_delay=a.replay_delay)
+
+
+def _link_loss(t: _Bernoulli | _GilbertElliott) -> LinkLoss:
+    if isinstance(t, _Bernoulli):
+        return LinkLoss("bernoulli", loss_good=t.p)
+    return LinkLoss("gilbert-elliott", t.loss_good, t.loss_bad, t.p_enter_bad, t.p_leave_bad)
+
+
 def _build(raw: Any, name: str) -> Scenario:
     t = schema.parse(_ScenarioFile, raw)
     lead = t.leader
     trajs = [lead.trajectory] if lead.has("trajectory") else lead.trajectories
-    attackers = tuple(
-        Attacker(a.position, a.range, None if a.targets is None else tuple(sorted(set(a.targets))),
-                 a.jitter, a.target_probability) for a in t.attackers)
-    n_others = len(t.formation.offsets)
+    attackers = tuple(_attacker(a) for a in t.attackers)
+    slots = t.formation.slots()
+    n_others = len(slots)
     scen = Scenario(
         name=t.name if t.has("name") else name,
         description=t.description,
-        offsets=tuple(t.formation.offsets),
+        offsets=slots,
         trajectories=tuple(Trajectory(x.type, x.params()) for x in trajs),
         attackers=attackers,
         **t.given("comm_range", "collision_distance", "dt", "episode_steps", "seed"),
@@ -229,6 +436,9 @@ def _build(raw: Any, name: str) -> Scenario:
         **{f"reward_{k}": v for k, v in t.reward.given().items()},
         **{f"leader_{k}": v for k, v in lead.given("kp", "kv").items()},
         dynamics=Dynamics(**t.dynamics.given()),
+        link_loss=_link_loss(t.link_loss) if t.has("link_loss") else None,
+        sensing=Sensing(**t.sensing.given()),
+        actuation=Actuation(**t.actuation.given()),
     )
     for k, a in enumerate(scen.attackers):
         schema.check_targets(a.targets, range(n_others), f"attackers[{k}].targets")
@@ -282,20 +492,47 @@ def _to_dict(s: Scenario) -> dict:
             "kv": s.leader_kv,
         },
         "followers": {"spawn": spawn(s.follower_spawn)},
-        "attackers": [
-            {
-                "position": list(a.position),
-                "range": a.range,
-                "targets": "all" if a.targets is None else list(a.targets),
-                "jitter": list(a.jitter),
-                "target_probability": a.target_probability,
-            }
-            for a in s.attackers
-        ],
+        "attackers": [_attacker_dict(a) for a in s.attackers],
         "reward": {"lambda1": s.reward_lambda1, "lambda2": s.reward_lambda2},
         "dynamics": {k: getattr(s.dynamics, k)
-                     for k in ("tau", "accel_max", "v_max", "yaw_rate_max", "mass")},
-    }
+                     for k in ("tau", "accel_max", "v_max", "yaw_rate_max", "mass")}
+        | _changed(s.dynamics, Dynamics(), ("model", "preset")),
+        "sensing": _changed(s.sensing, Sensing()),
+        "actuation": _changed(s.actuation, Actuation()),
+    } | ({"link_loss": _link_loss_dict(s.link_loss)} if s.link_loss else {})
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, tuple):
+        return [_plain(x) for x in v]
+    if isinstance(v, Trajectory):
+        return {"type": v.type, **v.params}
+    if isinstance(v, Duty | Bursts):
+        return {k: getattr(v, k) for k in v.__dataclass_fields__}
+    return v
+
+
+def _changed(obj: Any, default: Any, names: tuple[str, ...] = ()) -> dict:
+    """The fields of a dataclass that differ from ``default`` (so that a scenario without
+    the later sections reads as it did before they existed)."""
+    return {k: _plain(getattr(obj, k)) for k in names or obj.__dataclass_fields__
+            if getattr(obj, k) != getattr(default, k)}
+
+
+def _attacker_dict(a: Attacker) -> dict:
+    base = Attacker(a.position, a.range, a.targets)
+    return {"position": list(a.position), "range": a.range,
+            "targets": "all" if a.targets is None else list(a.targets),
+            "jitter": list(a.jitter), "target_probability": a.target_probability,
+            } | _changed(a, base, ("kind", "trajectory", "start", "stop", "duty", "bursts",
+                                   "jam_messages", *SPOOF_FIELDS))
+
+
+def _link_loss_dict(x: LinkLoss) -> dict:
+    if x.model == "bernoulli":
+        return {"model": "bernoulli", "p": x.loss_good}
+    return {"model": x.model, "p_enter_bad": x.p_enter_bad, "p_leave_bad": x.p_leave_bad,
+            "loss_good": x.loss_good, "loss_bad": x.loss_bad}
 
 
 def scenario_to_dict(s: Scenario) -> dict:

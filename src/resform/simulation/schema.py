@@ -301,15 +301,16 @@ def parse(table: type[Table], raw: Any, prefix: str = "") -> Any:
 
 def _path(loc: tuple, raw: Any) -> str:
     """``("leader", "trajectories", 0, "square", "side")`` -> ``leader.trajectories[0].side``
-    (the union's tag, here ``square``, is not a field of the file)."""
+    (the union's tag, here ``square``, is not a field of the file: a union is tagged by its
+    ``type``, ``kind`` or ``model`` field)."""
     out, node = "", raw
     for part in loc:
         if isinstance(part, int):
             out += f"[{part}]"
             node = node[part] if isinstance(node, list) and 0 <= part < len(node) else None
             continue
-        if isinstance(node, dict) and part not in node and part in (node.get("type"),
-                                                                  node.get("kind")):
+        if isinstance(node, dict) and part not in node and part in (
+                node.get("type"), node.get("kind"), node.get("model")):
             continue
         out += f".{part}"
         node = node.get(part) if isinstance(node, dict) else None
