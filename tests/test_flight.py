@@ -572,8 +572,14 @@ def test_dry_run_sends_nothing(rig_factory, simple_policy: OnnxPolicy) -> None:
     assert np.abs(log.cmd[m, 0]).max() > 0.05  # the leader's reference moves
 
 
-def test_single_drone_first_flight(tmp_path: Path, simple_policy: OnnxPolicy) -> None:
-    """The first real flight of docs/flight.md: the leader alone flies its path."""
+@pytest.mark.parametrize("dynamics", ["kinematic", "quadrotor"])
+def test_single_drone_first_flight(tmp_path: Path, simple_policy: OnnxPolicy,
+                                   dynamics: str) -> None:
+    """The first real flight of docs/flight.md: the leader alone flies its path; also on a
+    fake that flies the simulator's rigid-body Tello model (attitude, motor lag, cascaded
+    loop: ``FakeTello(dynamics="quadrotor")``), which tilts to move. (Five rigid-body fakes
+    hold the GIL too long for the 5-drone real-time rig on 2 cores, so the rig keeps the
+    kinematic fakes.)"""
     raw = flight_config_dict("paper_flight")
     raw["drones"] = raw["drones"][:1]
     raw["formation"]["offsets"] = []
@@ -583,7 +589,7 @@ def test_single_drone_first_flight(tmp_path: Path, simple_policy: OnnxPolicy) ->
     raw["mission"]["duration"] = 2.5
     with TelloSwarmSocket("127.0.0.1", 0, 0) as swarm, FakeTello(
             IPS[0], 0, state_port=swarm.state_address[1], initial_pose=(0.0, -1.5, 0.0, 1.2),
-            **FAKE) as fake:
+            dynamics=dynamics, **FAKE) as fake:
         raw["drones"][0].update(ip=fake.address[0], port=fake.address[1])
         src = SimulatedPoseSource({"tello1": fake}, rate_hz=120.0)
         try:
@@ -592,11 +598,16 @@ def test_single_drone_first_flight(tmp_path: Path, simple_policy: OnnxPolicy) ->
         finally:
             src.stop()
         assert res.reason == "completed" and fake.phase == "landed"
+        assert fake.max_tilt > (0.02 if dynamics == "quadrotor" else -1.0)
     log = read_flight_log(res.log_path)
     m = log.phase_mask("mission")
     track = np.linalg.norm(log.pos[m, 0] - log.ref[m], axis=1)
     assert log.ref[m, 1].max() - log.ref[m, 1].min() > 1.0  # 2.5 s of the 2 m line
-    assert track[log.mt[m] > 1.0].max() < 0.25, track.max()
+    print(dynamics, "leader tracking error after 1 s: max", track[log.mt[m] > 1.0].max())
+    # The rigid body's velocity loop rises in about 0.65 s (docs/dynamics.md) against the
+    # kinematic fake's 0.15 s lag, so the leader trails its reference more: measured
+    # 0.05 m kinematic and 0.25 m rigid-body on a loaded 2-core machine.
+    assert track[log.mt[m] > 1.0].max() < (0.25 if dynamics == "kinematic" else 0.45), track
 
 
 def test_cli_fly_and_plot_flight(tmp_path: Path, simple_onnx: Path) -> None:
@@ -772,3 +783,4 @@ def test_runtime_calls_links_only_through_the_protocol(tmp_path: Path,
                 "land"} <= calls, (nm, calls)
         link.battery.assert_any_call(query=True)
         link.battery.assert_any_call(query=False)
+

@@ -157,6 +157,32 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_robustness(args: argparse.Namespace) -> int:
+    from resform.evaluation.controllers import available_controllers
+    from resform.evaluation.robustness import robustness
+
+    controllers = args.controllers.split(",") if args.controllers else available_controllers()
+    axes = args.axes.split(",") if args.axes else None
+    if args.workers is not None and args.workers < 1:
+        print("resform robustness: --workers must be >= 1", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    from resform.ray_support import ray_session  # imports Ray only with --ray
+
+    command = "resform robustness " + " ".join(sys.argv[2:]) if sys.argv[1:2] == [
+        "robustness"] else "resform robustness"
+    with ray_session(args.ray):
+        rows = robustness(Path(args.out), controllers, axes, quick=args.quick,
+                          episodes=args.episodes, seed=args.seed, workers=args.workers,
+                          ray=args.ray is not None, figures=not args.no_figures,
+                          progress=not args.quiet, command=command)
+    report = (Path(args.out) / "robustness.md").read_text()
+    print("## " + report.split("\n## ")[1])  # the headline table
+    print(f"{len(rows)} rows -> {args.out}/robustness.json, robustness.md, figures/ "
+          f"({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="resform", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -200,6 +226,24 @@ def build_parser() -> argparse.ArgumentParser:
                    "runs over Ray (local: a local instance); results identical to a local run")
     r.set_defaults(func=_cmd_reproduce)
 
+    rb = sub.add_parser("robustness", help="every controller over the robustness matrix: "
+                        "swarms, attack models, noise, delay, speed, dynamics")
+    rb.add_argument("--out", required=True, help="output directory (robustness.json, "
+                    "robustness.md, figures/)")
+    rb.add_argument("--quick", action="store_true",
+                    help="one or two values per axis, 4 episodes (CI; about 3 min)")
+    rb.add_argument("--controllers", help="comma-separated subset (default: all available)")
+    rb.add_argument("--axes", help="comma-separated subset of the axes (default: all; "
+                    "docs/robustness.md lists them)")
+    rb.add_argument("--episodes", type=int, help="episodes per cell (default 10; 4 with --quick)")
+    rb.add_argument("--seed", type=int, default=0, help="evaluation seed (spawns)")
+    rb.add_argument("--workers", type=int, help="local worker processes (default: CPU count)")
+    rb.add_argument("--no-figures", action="store_true")
+    rb.add_argument("--quiet", action="store_true")
+    rb.add_argument("--ray", metavar="ADDRESS|local", help="spread the (controller, cell) runs "
+                    "over Ray (local: a local instance); results identical to a local run")
+    rb.set_defaults(func=_cmd_robustness)
+
     tr = sub.add_parser("train", help="train a follower policy (PPO or SAC)")
     tr.add_argument("--algo", choices=("ppo", "sac"),
                     help="the trainer of a new run (default ppo; a resumed run keeps its own)")
@@ -242,7 +286,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if getattr(args, "episodes", 1) < 1:
+    episodes = getattr(args, "episodes", None)  # None: the command's own default
+    if episodes is not None and episodes < 1:
         print("resform: --episodes must be >= 1", file=sys.stderr)
         return 2
     try:

@@ -12,6 +12,15 @@ constant ``velocity_tau``, yaw rate ``-d/100 * max_yaw_rate``), ``battery?``, ``
 like the real drone. Without any datagram for ``auto_land_timeout`` seconds (15 s on the real
 drone) a flying fake lands by itself.
 
+Dynamics: ``dynamics = "kinematic"`` (default) is the first-order velocity lag above;
+``dynamics = "quadrotor"`` flies the simulator's rigid-body model instead
+(:mod:`resform.simulation.quadrotor`, ``preset`` ``"tello"`` by default; needs torch): the rc
+command becomes a world velocity and yaw-rate command of its cascaded controller, the
+attitude is a state and the state string reports the real pitch and roll. Take-off and
+landing stay kinematic; the rigid body starts level, at hover, when take-off ends. The fake
+integrates it with 2 sub-steps per 20 ms physics step instead of the simulator's 8
+(a 1 m/s step response differs by at most 0.01 m/s), to keep the GIL free for the runtime.
+
 Its pose lives in a world ENU frame (x east, y north, z up, yaw counter-clockwise from +x), so
 a fake motion-capture system can read :meth:`FakeTello.pose` directly.
 
@@ -66,7 +75,21 @@ class FakeTello:
         physics_rate: float = 50.0,
         seed: int | None = 0,
         name: str | None = None,
+        dynamics: str = "kinematic",
+        preset: str = "tello",
     ) -> None:
+        if dynamics not in ("kinematic", "quadrotor"):
+            raise ValueError(f"FakeTello: dynamics must be 'kinematic' or 'quadrotor', "
+                             f"got {dynamics!r}")
+        self.dynamics = dynamics
+        self._quad_params = None
+        self._quad = None  # the rigid body's state while flying (dynamics = "quadrotor")
+        if dynamics == "quadrotor":
+            from dataclasses import replace
+
+            from resform.simulation import quadrotor
+
+            self._quad_params = replace(quadrotor.preset(preset), substeps=2)
         self.state_port = int(state_port)
         self.state_rate = float(state_rate)
         self.max_speed = float(max_speed)
@@ -104,10 +127,13 @@ class FakeTello:
         self._client: tuple[str, int] | None = None  # where the last command came from
         self._last_rx = time.monotonic()
         self._motor_time = 0.0
+        self._attitude = (0.0, 0.0)  # pitch, roll (rad) of the rigid body
         self._replies: collections.deque[tuple[float, bytes, tuple[str, int]]] = collections.deque()
         self._last_due = 0.0
         self._garbage_i = 0
         self._received: collections.deque[str] = collections.deque(maxlen=10_000)
+        #: the largest tilt (rad) the rigid body reached (0 when kinematic)
+        self.max_tilt = 0.0
         #: times the fake landed by itself after ``auto_land_timeout``
         self.auto_landings = 0
 
@@ -324,6 +350,8 @@ class FakeTello:
     # -- simulation ---------------------------------------------------------------------------
 
     def _motors_off_locked(self) -> None:
+        self._quad = None
+        self._attitude = (0.0, 0.0)
         self._phase = "landed"
         self._pos[2] = self._ground
         self._vel_body = [0.0, 0.0, 0.0]
@@ -350,6 +378,8 @@ class FakeTello:
                         pending.append(("ok", self._takeoff_requester))
                     self._takeoff_requester = None
             elif self._phase == "landing":
+                self._quad = None
+                self._attitude = (0.0, 0.0)
                 self._vel_body = [0.0, 0.0, 0.0]
                 self._yaw_rate = 0.0
                 self._pos[2] = max(self._pos[2] - self.land_speed * dt, self._ground)
@@ -366,26 +396,70 @@ class FakeTello:
                     c / 100.0 * self.max_speed,  # up
                 )
                 target_yaw_rate = -d / 100.0 * self.max_yaw_rate  # rc d is +clockwise
-                alpha = 1.0 - math.exp(-dt / max(self.velocity_tau, 1e-6))
-                for i in range(3):
-                    self._vel_body[i] += alpha * (target[i] - self._vel_body[i])
-                self._yaw_rate += alpha * (target_yaw_rate - self._yaw_rate)
-                fwd, left, up = self._vel_body
-                cy, sy = math.cos(self._yaw), math.sin(self._yaw)
-                self._pos[0] += (fwd * cy - left * sy) * dt
-                self._pos[1] += (fwd * sy + left * cy) * dt
-                self._pos[2] = max(self._ground, self._pos[2] + up * dt)
-                self._yaw = math.remainder(self._yaw + self._yaw_rate * dt, math.tau)
+                if self._quad_params is not None:
+                    self._rigid_body_step_locked(target, target_yaw_rate, dt)
+                else:
+                    self._kinematic_step_locked(target, target_yaw_rate, dt)
         for reply, dest in pending:
             self._queue_reply(reply, dest)
+
+    def _kinematic_step_locked(self, target: tuple[float, float, float],
+                               target_yaw_rate: float, dt: float) -> None:
+        alpha = 1.0 - math.exp(-dt / max(self.velocity_tau, 1e-6))
+        for i in range(3):
+            self._vel_body[i] += alpha * (target[i] - self._vel_body[i])
+        self._yaw_rate += alpha * (target_yaw_rate - self._yaw_rate)
+        fwd, left, up = self._vel_body
+        cy, sy = math.cos(self._yaw), math.sin(self._yaw)
+        self._pos[0] += (fwd * cy - left * sy) * dt
+        self._pos[1] += (fwd * sy + left * cy) * dt
+        self._pos[2] = max(self._ground, self._pos[2] + up * dt)
+        self._yaw = math.remainder(self._yaw + self._yaw_rate * dt, math.tau)
+
+    def _rigid_body_step_locked(self, target: tuple[float, float, float],
+                                target_yaw_rate: float, dt: float) -> None:
+        import torch
+
+        from resform.simulation import quadrotor
+
+        qp = self._quad_params
+        if self._quad is None:  # take-off just ended: level, at rest, at hover thrust
+            self._quad = quadrotor.hover_state(
+                qp, torch.tensor(self._pos, dtype=torch.float64),
+                torch.tensor(self._yaw, dtype=torch.float64))
+        fwd, left, up = target
+        cy, sy = math.cos(self._yaw), math.sin(self._yaw)
+        v_cmd = torch.tensor([fwd * cy - left * sy, fwd * sy + left * cy, up],
+                             dtype=torch.float64)
+        with torch.no_grad():
+            q = quadrotor.step_velocity(qp, self._quad, v_cmd,
+                                        torch.tensor(target_yaw_rate, dtype=torch.float64), dt)
+        if q.pos[2] < self._ground:  # the floor: no sinking through it
+            q = q._replace(pos=torch.cat([q.pos[:2], q.pos.new_tensor([self._ground])]),
+                           vel=torch.cat([q.vel[:2], q.vel.new_zeros(1)]))
+        self._quad = q
+        self._pos = [float(v) for v in q.pos]
+        self._yaw = float(quadrotor.yaw_of(q.quat))
+        vx, vy, vz = (float(v) for v in q.vel)
+        cy, sy = math.cos(self._yaw), math.sin(self._yaw)
+        self._vel_body = [vx * cy + vy * sy, -vx * sy + vy * cy, vz]
+        w, x, y, z = (float(v) for v in q.quat)
+        roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+        pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+        self._attitude = (pitch, roll)
+        self.max_tilt = max(self.max_tilt, float(quadrotor.tilt_of(q.quat)))
 
     def _state_string_locked(self) -> str:
         fwd, left, up = self._vel_body
         h = self._pos[2] - self._ground
         yaw_deg = -math.degrees(self._yaw)  # the Tello's yaw is clockwise-positive
+        # ZYX Euler angles of the rigid body (0 when kinematic): pitch positive nose down,
+        # roll positive right side up (about the FLU body axes); the SDK does not say
+        pitch_deg = math.degrees(self._attitude[0])
+        roll_deg = math.degrees(self._attitude[1])
         return (
             "mid:-1;x:0;y:0;z:0;mpry:0,0,0;"
-            f"pitch:0;roll:0;yaw:{round(yaw_deg)};"
+            f"pitch:{round(pitch_deg)};roll:{round(roll_deg)};yaw:{round(yaw_deg)};"
             f"vgx:{round(fwd * 10)};vgy:{round(-left * 10)};vgz:{round(-up * 10)};"
             f"templ:60;temph:63;tof:{round(h * 100) + 10};h:{round(h * 100)};"
             f"bat:{self.battery};baro:{self._pos[2] + 100.0:.2f};time:{int(self._motor_time)};"
