@@ -449,6 +449,13 @@ def _build(raw: Any, name: str) -> Scenario:
         raise FieldError("n_max", f"must be <= number of other drones ({n_others}), got "
                          f"{scen.n_max}")
     schema.check_slots(scen.offsets, scen.collision_distance)
+    for k, a in enumerate(scen.attackers):  # times are counted in whole steps
+        if a.replay_delay and round(a.replay_delay / scen.dt) == 0:
+            raise FieldError(f"attackers[{k}].replay_delay", f"{a.replay_delay} s rounds to "
+                             f"no replay at dt = {scen.dt}; use 0 or at least dt / 2")
+        if a.stop is not None and round(a.stop / scen.dt) <= round(a.start / scen.dt):
+            raise FieldError(f"attackers[{k}].stop", f"{a.stop} s rounds to an empty window "
+                             f"after start = {a.start} s at dt = {scen.dt}")
     return scen
 
 
@@ -525,7 +532,10 @@ def _attacker_dict(a: Attacker) -> dict:
             "targets": "all" if a.targets is None else list(a.targets),
             "jitter": list(a.jitter), "target_probability": a.target_probability,
             } | _changed(a, base, ("kind", "trajectory", "start", "stop", "duty", "bursts",
-                                   "jam_messages", *SPOOF_FIELDS))
+                                   "jam_messages", *SPOOF_FIELDS)) | (
+        # a spoofer whose only field is a zero bias still has to say it spoofs something
+        {"bias": list(a.bias)} if a.kind == "spoof" and all(
+            getattr(a, f) == getattr(base, f) for f in SPOOF_FIELDS) else {})
 
 
 def _link_loss_dict(x: LinkLoss) -> dict:

@@ -217,7 +217,9 @@ def active(tp: ThreatParams, ts: ThreatState, step: torch.Tensor, dt: float) -> 
         s = step[:, None]
         on = both(on, (s >= tp.start_step) & (s < tp.stop_step))
     if tp.duty:
-        t = step[:, None].to(torch.float32) * dt - tp.duty_phase
+        # + dt / 1000: a step that starts an on-phase exactly must not round to just
+        # before it (float32 seconds); far below a step, so no other step moves
+        t = step[:, None].to(torch.float32) * dt - tp.duty_phase + 1e-3 * dt
         on = both(on, torch.remainder(t, tp.duty_period) < tp.duty_on * tp.duty_period)
     if tp.bursts:
         on = both(on, ts.attacker_on)
