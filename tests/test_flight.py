@@ -604,7 +604,7 @@ def test_single_drone_first_flight(tmp_path: Path, simple_policy: OnnxPolicy,
     track = np.linalg.norm(log.pos[m, 0] - log.ref[m], axis=1)
     assert log.ref[m, 1].max() - log.ref[m, 1].min() > 1.0  # 2.5 s of the 2 m line
     print(dynamics, "leader tracking error after 1 s: max", track[log.mt[m] > 1.0].max())
-    # The rigid body's velocity loop rises in about 0.65 s (docs/dynamics.md) against the
+    # The rigid body's velocity loop rises in about 0.8 s (docs/dynamics.md) against the
     # kinematic fake's 0.15 s lag, so the leader trails its reference more: measured
     # 0.05 m kinematic and 0.25 m rigid-body on a loaded 2-core machine.
     assert track[log.mt[m] > 1.0].max() < (0.25 if dynamics == "kinematic" else 0.45), track

@@ -43,7 +43,8 @@ Controller (two public layers):
        tau_cmd= clip(J k_rate (w_des - omega) + omega x J omega, +-torque_max)
 
    ``psi_ref`` (the heading setpoint) is a state: it integrates the yaw-rate command,
-   as PX4 does in velocity mode.
+   as PX4 does in velocity mode, held within ``rate_max_z / k_att_z`` of the heading
+   (no wind-up when the command outruns the drone).
 
 Integration of one sub-step ``h = dt / substeps`` (semi-implicit): motors exactly
 (``x += (1 - exp(-h / tau_m)) (u - x)``); then ``omega`` by the implicit midpoint rule
@@ -150,6 +151,11 @@ class QuadrotorParams:
     def thrust_to_weight(self) -> float:
         return self.thrust_max / self.hover_thrust
 
+    @property
+    def yaw_lead_max(self) -> float:
+        """The most the heading setpoint leads the heading (rad): ``rate_max_z / k_att_z``."""
+        return self.rate_max[2] / self.k_att[2]
+
 
 # --- presets ---------------------------------------------------------------------------
 
@@ -168,7 +174,9 @@ def _crazyflie() -> QuadrotorParams:
         motor_tau=0.025, drag=(9.1785e-7 * sum_omega, 9.1785e-7 * sum_omega,
                                10.311e-7 * sum_omega),
         rate_max=(6.0, 6.0, 3.0), tilt_max=math.radians(45.0),
-        k_vel=2.0, k_att=(6.0, 6.0, 3.0), k_rate=(10.0, 10.0, 10.0))
+        # roll/pitch rate gain 0.5 / motor_tau: the rate loop with the motor lag at damping
+        # 1/sqrt(2), ~3x the attitude gain, so the tilt does not overshoot tilt_max
+        k_vel=2.0, k_att=(6.0, 6.0, 3.0), k_rate=(20.0, 20.0, 10.0))
 
 
 def _tello() -> QuadrotorParams:
@@ -188,7 +196,7 @@ def _tello() -> QuadrotorParams:
         thrust_min=0.0, thrust_max=2.0 * m * g, torque_max=(dxy, dxy, dz),
         motor_tau=0.03, drag=tuple(d * s_m for d in cf.drag),
         rate_max=(5.0, 5.0, 3.0), tilt_max=math.radians(35.0),
-        k_vel=1.8, k_att=(5.0, 5.0, 3.0), k_rate=(8.3, 8.3, 8.3))
+        k_vel=1.8, k_att=(5.0, 5.0, 3.0), k_rate=(16.7, 16.7, 8.3))  # 0.5 / motor_tau
 
 
 PRESETS = ("crazyflie", "tello")
@@ -204,11 +212,20 @@ def preset(name: str) -> QuadrotorParams:
     raise ValueError(f"quadrotor preset: unknown {name!r}, expected one of {PRESETS}")
 
 
+#: The controller never asks for a vertical thrust component below this fraction of m g.
+_FZ_FLOOR = 0.05
+
+
 def feasible_accel(params: QuadrotorParams) -> float:
-    """The largest acceleration norm reachable in every direction (m/s^2): straight up
-    needs ``T_max / m - g``, sideways needs ``g tan(tilt_max)`` (altitude held)."""
-    return min(params.thrust_max / params.mass - params.gravity,
-               params.gravity * math.tan(params.tilt_max))
+    """The largest acceleration norm reachable in every direction (m/s^2), the distance
+    from ``a = 0`` to the edge of the reachable set: up, ``T_max / m - g`` (thrust limit);
+    the tilt limit makes the reachable accelerations a cone of half-angle ``tilt_max``
+    around ``+z`` with its apex at ``-g e_z``, at distance ``g sin(tilt_max)`` (reached
+    ``tilt_max`` below the horizontal: sideways alone allows ``g tan(tilt_max)``); down,
+    ``g - max(thrust_min / m, 0.05 g)`` (the controller's floor on the vertical thrust)."""
+    g = params.gravity
+    return min(params.thrust_max / params.mass - g, g * math.sin(params.tilt_max),
+               g - max(params.thrust_min / params.mass, _FZ_FLOOR * g))
 
 
 def for_point_mass(params: QuadrotorParams, accel_max: float,
@@ -365,7 +382,7 @@ def _controller(params: QuadrotorParams, state: QuadState, acc_des: torch.Tensor
     # Thrust vector: gravity, the commanded acceleration and the drag the airframe will
     # meet (a feed-forward that does what a real velocity loop's integral term does).
     f = m * acc_des + drag_world
-    fz = (f[..., 2] + m * g).clamp_min(0.05 * m * g)  # never ask for downward thrust
+    fz = (f[..., 2] + m * g).clamp_min(_FZ_FLOOR * m * g)  # never ask for downward thrust
     fxy = f[..., :2]
     n_xy = torch.linalg.vector_norm(fxy, dim=-1)
     # Tilt limit: keep the vertical component (altitude first), shorten the horizontal.
@@ -431,7 +448,12 @@ def _substep(params: QuadrotorParams, state: QuadState, acc_des: torch.Tensor,
     acc = acc - acc.new_tensor([0.0, 0.0, g])
     vel = state.vel + h * acc
     pos = state.pos + (0.5 * h) * (state.vel + vel)
-    yaw_ref = _wrap(state.yaw_ref + h * yaw_rate_cmd)
+    # Heading setpoint: the integrated command, held within rate_max_z / k_att_z of the
+    # heading (where the yaw P term saturates the yaw rate) so that it cannot wind up when
+    # the command outruns the drone; large heading errors would also tilt it past tilt_max.
+    yaw = yaw_of(quat)
+    lead = _wrap(state.yaw_ref + h * yaw_rate_cmd - yaw)
+    yaw_ref = _wrap(yaw + lead.clamp(-params.yaw_lead_max, params.yaw_lead_max))
     return QuadState(pos, vel, quat, omega1, thrust, torque, yaw_ref)
 
 
@@ -444,8 +466,8 @@ def step(params: QuadrotorParams, state: QuadState, acc_des: torch.Tensor,
             :func:`velocity_loop` or a tracking law; not clipped here (both of the
             project's laws clip it to ``accel_max``), but the thrust vector is limited by
             ``tilt_max`` and the thrust by ``[thrust_min, thrust_max]``.
-        yaw_rate_cmd: heading-rate command (rad/s, counter-clockwise), integrated into
-            ``state.yaw_ref``.
+        yaw_rate_cmd: heading-rate command (rad/s, counter-clockwise), clipped to
+            ``+-rate_max[2]`` and integrated into ``state.yaw_ref``.
         dt: the simulator step (0.02 s); a Python float.
 
     Shapes:
@@ -454,7 +476,10 @@ def step(params: QuadrotorParams, state: QuadState, acc_des: torch.Tensor,
     """
     h = float(dt) / params.substeps
     k = _constants(params, state.pos)
-    yaw_rate_cmd = yaw_rate_cmd.to(state.pos.dtype)
+    # Clipped to the yaw-rate limit: beyond it the clipped yaw feed-forward would leave its
+    # roll and pitch parts, which then tilt the drone.
+    yaw_rate_cmd = yaw_rate_cmd.to(state.pos.dtype).clamp(-params.rate_max[2],
+                                                          params.rate_max[2])
     for _ in range(params.substeps):  # fixed count: unrolled by torch.compile
         state = _substep(params, state, acc_des, yaw_rate_cmd, h, k)
     return state
