@@ -24,6 +24,7 @@ from resform.deployment.pose import (
     quaternion_from_yaw,
     read_provider,
 )
+from resform.simulation.observation import noisy
 
 __all__ = ["Fault", "SimulatedPoseSource"]
 
@@ -139,8 +140,8 @@ class SimulatedPoseSource(PoseSource):
                 pos, quat = read_provider(provider)
             except Exception:  # noqa: BLE001 - a failing provider is a dropout, not a crash
                 continue
-            if self.position_noise_std > 0:
-                pos = pos + self._rng.normal(0.0, self.position_noise_std, 3)
+            if self.position_noise_std > 0:  # the simulator's [sensing] noise, same function
+                pos = noisy(pos, self._rng.standard_normal(3), self.position_noise_std)
             if self.yaw_noise_std > 0:
                 dq = quaternion_from_yaw(self._rng.normal(0.0, self.yaw_noise_std))
                 quat = _quat_mul(dq, quat)

@@ -8,7 +8,17 @@ attitude loop assumed ideal. The leader's thrust comes from the paper's tracking
 (eq. "controller3", first line), p''_1 = p''*_1 - k_v (v_1 - v*_1) - k_p (p_1 - p*_1);
 a follower's thrust comes from an inner loop that tracks its velocity command,
 p''_i = (v_cmd - v_i) / tau. Both accelerations are clipped in norm to ``accel_max``.
-Integration is semi-implicit Euler with step ``dt``.
+Integration is semi-implicit Euler with step ``dt``. With ``dynamics.model = "quadrotor"``
+the same desired accelerations (the leader's law, the followers' velocity loop with gain
+``k_vel``) drive the rigid body of :mod:`resform.simulation.quadrotor` instead (attitude,
+motor lag, cascaded loops; its state in ``SimState.body``), and the leader acceleration the
+followers measure is the one it really had.
+
+Threats and imperfections (``docs/scenarios.md``): :mod:`resform.simulation.threats`
+decides each follower's leader link (jammed, lost, spoofed) after every transition; the
+measurements may be delayed and noisy (``[sensing]``), the actions delayed and
+rate-limited (``[actuation]``). A mechanism the scenario does not use costs nothing: it is
+skipped when the step is traced, and its state fields are empty.
 
 Episodes have a fixed length and no early termination; ``done`` is a time-limit truncation
 (bootstrap it, do not zero it). Environments reset together by :func:`reset` are at the
@@ -35,6 +45,7 @@ from resform.simulation.observation import (
     PolicyObservation,
     follower_self_mask,
     measure,
+    noisy,
     pairwise_distance,
     policy_observation,
 )
@@ -375,11 +386,11 @@ def _sensed(params: SimParams, state: SimState, dist: torch.Tensor):
         old = state.past[:, sens.delay]
         pos, vel, acc = old[..., 0:3], old[..., 3:6], state.past_leader_acc[:, sens.delay]
     if sens.position_noise:
-        pos = pos + sens.position_noise * rng.normal(state.key, state.step, pos.shape[1:],
-                                                     "position_noise")
+        pos = noisy(pos, rng.normal(state.key, state.step, pos.shape[1:], "position_noise"),
+                    sens.position_noise)
     if sens.velocity_noise:
-        vel = vel + sens.velocity_noise * rng.normal(state.key, state.step, vel.shape[1:],
-                                                     "velocity_noise")
+        vel = noisy(vel, rng.normal(state.key, state.step, vel.shape[1:], "velocity_noise"),
+                    sens.velocity_noise)
     exact = not (sens.delay or sens.position_noise)
     return pos, vel, acc, dist if exact else None
 

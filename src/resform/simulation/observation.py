@@ -115,6 +115,18 @@ def under_attack(
     return xp.any(hit, axis=-1)
 
 
+def noisy(value: Array, standard_normal: Array | None, sigma: float) -> Array:
+    """A measurement with Gaussian noise (``[sensing]``): ``value + sigma z``.
+
+    ``standard_normal`` ``z`` (same shape as ``value``, or broadcastable) comes from the
+    caller's generator: the simulator's counter-based one (seeded per environment and
+    step, :mod:`resform.simulation.rng`), or NumPy's in a flight test; with ``sigma = 0``
+    the value itself, untouched."""
+    if not sigma or standard_normal is None:
+        return value
+    return value + sigma * standard_normal
+
+
 def pairwise_distance(pos: Array) -> Array:
     """``[B, N, 3] -> [B, N, N]`` Euclidean distances (exact zeros on the diagonal)."""
     xp = array_namespace(pos)

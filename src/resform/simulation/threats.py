@@ -171,6 +171,7 @@ class LinkState(NamedTuple):
     ``fake_*`` ``[B, F, 3]``: the spoofed leader data (position bias to subtract from
     ``p_i - p_1``, and the delivered velocity and acceleration offsets), zero elsewhere;
     ``replay_step`` ``[B, F]`` long: the step whose reference a replay delivers (-1: none).
+    The three ``fake_*``/``replay_step`` fields are ``None`` when no attacker spoofs.
     """
 
     link_up: torch.Tensor
@@ -178,9 +179,9 @@ class LinkState(NamedTuple):
     lost: torch.Tensor
     spoofed: torch.Tensor
     messages_cut: torch.Tensor
-    fake_position_bias: torch.Tensor
-    fake_velocity_bias: torch.Tensor
-    replay_step: torch.Tensor
+    fake_position_bias: torch.Tensor | None
+    fake_velocity_bias: torch.Tensor | None
+    replay_step: torch.Tensor | None
 
 
 def move_attackers(tp: ThreatParams, attacker_pos: torch.Tensor,
@@ -236,11 +237,9 @@ def link_state(tp: ThreatParams, ts: ThreatState, follower_pos: torch.Tensor,
     """
     B, F, _ = follower_pos.shape
     dev = follower_pos.device
-    no = torch.zeros(B, F, dtype=torch.bool, device=dev)
-    zero3 = torch.zeros(B, F, 3, dtype=follower_pos.dtype, device=dev)
-    none_step = torch.full((B, F), -1, dtype=torch.long, device=dev)
     A = attacker_pos.shape[1]
-    hit = torch.zeros(B, F, 0, dtype=torch.bool, device=dev)
+    no = torch.zeros(B, F, dtype=torch.bool, device=dev)  # spoofed, lost, cut when absent
+    hit = no[..., None][..., :0]  # [B, F, 0]
     if A:
         d = torch.linalg.vector_norm(follower_pos[:, :, None, :] - attacker_pos[:, None, :, :],
                                      dim=-1)
@@ -248,15 +247,18 @@ def link_state(tp: ThreatParams, ts: ThreatState, follower_pos: torch.Tensor,
         on = active(tp, ts, step, dt)
         if on is not None:
             hit = hit & on[:, None, :]
-    jammed = (hit & tp.is_dos).any(dim=-1) if A else no
+    if not A:
+        jammed = no
+    else:
+        jammed = (hit & tp.is_dos).any(dim=-1) if tp.spoof else hit.any(dim=-1)
     lost = no
     if tp.loss is not None:
         u = rng.uniform(ts.key, step, (F,), "loss")
         p = tp.loss_good if tp.loss == "bernoulli" else torch.where(
             ts.link_bad, tp.loss_bad, tp.loss_good)
         lost = u < p
-    link_up = ~jammed & ~lost
-    spoofed, pos_bias, vel_bias, replay = no, zero3, zero3, none_step
+    link_up = ~jammed if tp.loss is None else ~jammed & ~lost
+    spoofed, pos_bias, vel_bias, replay = no, None, None, None
     if tp.spoof:
         by = hit & tp.is_spoof & link_up[..., None]  # [B, F, A]
         spoofed = by.any(dim=-1)
@@ -265,6 +267,7 @@ def link_state(tp: ThreatParams, ts: ThreatState, follower_pos: torch.Tensor,
         bias_a = tp.bias + tp.bias_rate * since[..., None]  # [B, A, 3]
         pos_bias = torch.einsum("bfa,bac->bfc", w, bias_a)
         vel_bias = torch.einsum("bfa,ac->bfc", w, tp.velocity_bias)
+        replay = torch.full((B, F), -1, dtype=torch.long, device=dev)
         if tp.replay:
             lag = (by.to(torch.long) * tp.replay_steps).amax(dim=-1)  # [B, F]
             replay = torch.where(lag > 0, (step[:, None] - lag).clamp_min(0), -1)
