@@ -247,10 +247,7 @@ def link_state(tp: ThreatParams, ts: ThreatState, follower_pos: torch.Tensor,
         on = active(tp, ts, step, dt)
         if on is not None:
             hit = hit & on[:, None, :]
-    if not A:
-        jammed = no
-    else:
-        jammed = (hit & tp.is_dos).any(dim=-1) if tp.spoof else hit.any(dim=-1)
+    jammed = (hit & tp.is_dos).any(dim=-1) if tp.spoof else hit.any(dim=-1)  # A = 0: none
     lost = no
     if tp.loss is not None:
         u = rng.uniform(ts.key, step, (F,), "loss")
