@@ -130,8 +130,33 @@ class AngleController(AccelerationController):
         return self.leader_terms(meas) + self.kp * term
 
 
+class NeighbourDisplacementController(AccelerationController):
+    """The displacement law with a learning-free estimate of the blanked leader data.
+
+    Linked: exactly :class:`DisplacementController`. Jammed: each sensed neighbour j gives
+    an estimate of the follower's slot error by assuming j holds its own slot,
+    ``e_ij = (p_i - p_j) - (p*_1i - p*_1j) = nbr_offset - nbr_rel`` (exact when j is the
+    leader); the follower averages them, takes the neighbours' mean velocity for the
+    leader's and zero for its acceleration, and applies the same law. With no neighbour
+    it coasts (zero acceleration: it holds its velocity).
+    """
+
+    name = "nbr-displacement"
+
+    def acceleration(self, meas: Measurements) -> torch.Tensor:
+        linked = self.leader_terms(meas) - self.kp * (meas.leader_rel - meas.offsets)
+        w = meas.nbr_mask.to(meas.ego_vel.dtype).unsqueeze(-1)  # [B, F, M, 1]
+        n = w.sum(dim=2)  # [B, F, 1]
+        mean = lambda x: (w * x).sum(dim=2) / n.clamp_min(1.0)  # noqa: E731
+        err = mean(meas.nbr_offset - meas.nbr_rel)
+        jammed = -self.kv * (meas.ego_vel - mean(meas.nbr_vel)) - self.kp * err
+        jammed = torch.where(n > 0, jammed, torch.zeros_like(jammed))  # coast: alone
+        return torch.where(meas.link_up.unsqueeze(-1), linked, jammed)
+
+
 CLASSICAL = {
     "displacement": DisplacementController,
     "distance": DistanceController,
     "angle": AngleController,
+    "nbr-displacement": NeighbourDisplacementController,
 }

@@ -14,7 +14,10 @@ from resform.simulation.scenario import Scenario
 
 CLASSICAL_NAMES = ("distance", "displacement", "angle")
 LEARNED_NAMES = ("ppo", "sac", "gat")
+#: Learning-free controllers beyond the paper's three (not in its table; ``--controllers``).
+EXTRA_CLASSICAL = ("nbr-displacement",)
 DISPLAY = {"distance": "Distance", "displacement": "Displacement", "angle": "Angle",
+           "nbr-displacement": "Nbr-displacement",
            "ppo": "PPO", "sac": "SAC", "gat": "GAT", "policy": "Policy"}
 
 
@@ -47,4 +50,5 @@ def make_controller(name: str, scenario: Scenario, policy_dir: str | Path | None
             ) from exc
         return load_policy_controller(name, scenario, policy_dir)
     raise UnknownControllerError(
-        f"unknown controller '{name}' (known: {', '.join(CLASSICAL_NAMES + LEARNED_NAMES)})")
+        f"unknown controller '{name}' (known: "
+        f"{', '.join(CLASSICAL_NAMES + EXTRA_CLASSICAL + LEARNED_NAMES)})")
