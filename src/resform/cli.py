@@ -231,7 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
     rb.add_argument("--out", required=True, help="output directory (robustness.json, "
                     "robustness.md, figures/)")
     rb.add_argument("--quick", action="store_true",
-                    help="one or two values per axis, 4 episodes (CI; about 3 min)")
+                    help="one or two values per axis, 4 episodes of 10 s (CI; about 80 s)")
     rb.add_argument("--controllers", help="comma-separated subset (default: all available)")
     rb.add_argument("--axes", help="comma-separated subset of the axes (default: all; "
                     "docs/robustness.md lists them)")
