@@ -28,7 +28,7 @@ from resform.simulation.schema import TRAJECTORY_TYPES, UNSET, FieldError, Table
 
 __all__ = ["TRAJECTORY_TYPES", "Actuation", "Attacker", "Bursts", "Duty", "Dynamics", "LinkLoss",
            "Scenario", "ScenarioError", "Sensing", "SpawnRegion", "Trajectory", "load_scenario",
-           "scenario_to_dict", "validate_scenario_dict"]
+           "scenario_to_dict", "validate_scenario_dict", "VALIDATION_SCENARIOS"]
 BUILTIN_MISSIONS = (
     "circle-no-attack",
     "circle",
@@ -45,6 +45,9 @@ QUADROTOR_PRESETS = ("tello", "crazyflie")
 MAX_DELAY_STEPS = 100
 #: Built-in training scenarios (docs/scenarios.md).
 TRAINING_SCENARIOS = ("train", "train-tilt", "train-tilt30")
+#: The validation set (scripts/make_validation_set.py): what selection is scored on, never
+#: the seven missions (docs/scenarios.md, "Validation scenarios").
+VALIDATION_SCENARIOS = tuple(f"val-{k:02d}" for k in range(12))
 
 
 class ScenarioError(ValueError):
@@ -557,8 +560,10 @@ def load_scenario(source: str | Path) -> Scenario:
         ScenarioError: unknown name, unreadable file, TOML syntax error, or a bad field.
     """
     src = str(source)
-    if src in BUILTIN_MISSIONS or src in TRAINING_SCENARIOS:
-        text = resources.files("resform.simulation").joinpath(f"scenarios/{src}.toml").read_text()
+    if src in BUILTIN_MISSIONS or src in TRAINING_SCENARIOS or src in VALIDATION_SCENARIOS:
+        sub = "validation/" if src in VALIDATION_SCENARIOS else ""
+        text = resources.files("resform.simulation").joinpath(
+            f"scenarios/{sub}{src}.toml").read_text()
         name, where = src, f"{src}.toml"
     else:
         path = Path(src)

@@ -1,0 +1,133 @@
+"""Write the validation scenarios: the set that selection (recipes, seeds, pools) is scored on.
+
+    .venv/bin/python scripts/make_validation_set.py --count 12 --seed 0 \
+        --out src/resform/simulation/scenarios/validation
+
+Scenario k takes the formation kind, the trajectory type and the threat in turn from fixed
+cycles (so 12 scenarios hold each trajectory type and each threat twice, paired
+differently), and draws the rest from ``random.Random(seed)`` in a fixed order: 3-10
+followers, spacing 0.5-0.7 m, the trajectory's size and speed (0.8-2.5 m/s) and an
+orientation tilted up to 60 deg about a random horizontal axis (lines stay axis-aligned),
+a spawn, and the threat's position and strength. Threats: the paper's kind of jammer on one
+follower, a whole-swarm jammer, a moving one, a duty-cycled one, Bernoulli link loss, a
+spoofer. The seven evaluation missions and
+their geometry are excluded by construction: no lemniscate, no circle of radius 2 m at
+1 rad/s, no 6-follower grid, no jammer at [0, 4, -1], no leader spawn at [0, 4, 0]
+(``tests/test_validation_set.py`` checks it, and that the shipped files are what this
+script writes). The draws are written into the files, so a scenario needs no random state.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import random
+from pathlib import Path
+
+KINDS = ("grid", "wedge", "line", "ring", "column")
+TRAJECTORIES = ("circle", "line_x", "line_y", "line_z", "square", "figure_eight")
+THREATS = ("dos-one", "dos-all", "moving", "duty", "loss", "spoof")
+
+
+def _r(x: float, nd: int = 2) -> float:
+    return round(x, nd)
+
+
+def _trajectory(rng: random.Random, kind: str) -> str:
+    speed = rng.uniform(0.8, 2.5)  # m/s, roughly
+    if kind == "circle":
+        radius = rng.uniform(1.2, 3.0)
+        if abs(radius - 2.0) < 0.1:  # never the missions' circle
+            radius += 0.3
+        body = f'type = "circle", radius = {_r(radius)}, omega = {_r(speed / radius)}'
+    elif kind.startswith("line"):
+        length = rng.uniform(2.0, 5.0)
+        body = f'type = "{kind}", length = {_r(length)}, period = {_r(2 * length / speed)}'
+    elif kind == "square":
+        side = rng.uniform(2.0, 4.0)
+        body = f'type = "square", side = {_r(side)}, side_time = {_r(side / speed)}'
+    else:
+        scale = rng.uniform(0.8, 1.6)
+        body = f'type = "figure_eight", scale = {_r(scale)}, omega = {_r(speed / (2 * scale))}'
+    tilt = math.degrees(math.acos(1.0 - rng.random() * (1.0 - math.cos(math.radians(60)))))
+    if kind in ("line_x", "line_y", "line_z"):
+        return "{ " + body + " }"
+    return "{ " + body + f", tilt = {_r(tilt, 1)}, tilt_axis = {_r(rng.random() * 360, 1)} }}"
+
+
+def _threat(rng: random.Random, kind: str, n: int, centre: tuple[float, float, float]
+            ) -> str:
+    x, y, z = (_r(c + rng.uniform(-1.5, 1.5)) for c in centre)
+    pos = f"[{x}, {y}, {_r(z - rng.uniform(0.5, 1.5))}]"
+    rng_m = _r(rng.uniform(1.5, 3.0))
+    if kind == "loss":
+        return f'[link_loss]\nmodel = "bernoulli"\np = {_r(rng.uniform(0.1, 0.5))}\n'
+    head = f"[[attackers]]\nposition = {pos}\nrange = {rng_m}\n"
+    if kind == "dos-one":
+        return head + f"targets = [{rng.randrange(n)}]\n"
+    if kind == "dos-all":
+        return head + 'targets = "all"\n'
+    if kind == "moving":
+        return head + ('targets = "all"\ntrajectory = { type = "circle", radius = '
+                       f'{_r(rng.uniform(0.5, 1.5))}, omega = {_r(rng.uniform(0.2, 1.0))} }}\n')
+    if kind == "duty":
+        return head + (f'targets = "all"\nduty = {{ period = {_r(rng.uniform(1.0, 4.0))}, '
+                       f'on = {_r(rng.uniform(0.2, 0.8))} }}\n')
+    bias = [_r(rng.uniform(-0.5, 0.5)) for _ in range(2)] + [0.0]
+    return head + f'kind = "spoof"\ntargets = "all"\nbias = {bias}\n'
+
+
+def scenario_text(index: int, rng: random.Random) -> str:
+    # Types, threats and kinds cycle (each trajectory and threat type twice in 12, in
+    # different pairings); sizes, speeds, orientations and positions are drawn.
+    kind = KINDS[index % len(KINDS)]
+    n = rng.randint(3, 10)
+    if kind == "grid" and n == 6:
+        n = 7  # never the missions' formation
+    spacing = _r(rng.uniform(0.5, 0.7))
+    traj = _trajectory(rng, TRAJECTORIES[index % len(TRAJECTORIES)])
+    centre = (_r(rng.uniform(-2.0, 2.0)), _r(rng.uniform(-2.0, 2.0)), _r(rng.uniform(0.5, 1.5)))
+    threat = THREATS[(index + index // len(THREATS)) % len(THREATS)]
+    lines = [
+        f"# Validation scenario {index} (scripts/make_validation_set.py): {kind} of {n}, "
+        f"{threat}.",
+        f'name = "val-{index:02d}"',
+        f'description = "validation: {kind} of {n} followers, {threat}"',
+        f"seed = {1000 + index}",
+        f"n_max = {min(6, n)}",
+        "",
+        "[formation]",
+        f'shape = {{ kind = "{kind}", n = {n}, spacing = {spacing} }}',
+        "",
+        "[leader]",
+        f"trajectory = {traj}",
+        f'spawn = {{ kind = "ball", center = [{centre[0]}, {centre[1]}, {centre[2]}], '
+        "radius = 0.3 }",
+        "",
+        _threat(rng, threat, n, centre).rstrip("\n"),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def validation_set(count: int, seed: int) -> dict[str, str]:
+    """``{file name: TOML text}`` of the whole set."""
+    rng = random.Random(seed)
+    return {f"val-{k:02d}.toml": scenario_text(k, rng) for k in range(count)}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--count", type=int, default=12, help="scenarios to write")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the draws")
+    ap.add_argument("--out", required=True, help="directory to write val-XX.toml into")
+    a = ap.parse_args()
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, text in validation_set(a.count, a.seed).items():
+        (out / name).write_text(text)
+    print(f"{a.count} scenarios -> {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
