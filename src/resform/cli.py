@@ -183,17 +183,35 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train_estimator(args: argparse.Namespace) -> int:
+    from resform.learning.estimator import estimator_config, train_estimator
+
+    d = {k: v for k, v in (("encoder", args.encoder), ("seed", args.seed),
+                           ("scenario", args.scenario)) if v is not None}
+    d.update(_parse_set(args.set))
+    cfg = estimator_config(d)  # every field checked before any work starts
+    meta = train_estimator(cfg, Path(args.out), progress=not args.quiet)
+    held = meta["holdout_loss"]
+    print(f"link estimator ({cfg.encoder}, {meta['samples']} samples): training loss "
+          f"{meta['train_loss'][-1]:.4f}, held-out {'-' if held is None else f'{held:.4f}'} "
+          f"-> {args.out}/estimator.safetensors; use it with --controller est-displacement "
+          f"--policy {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="resform", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
 
     e = sub.add_parser("eval", help="evaluate one controller on one mission or scenario file")
     e.add_argument("--controller", required=True,
-                   help="distance | displacement | angle | ppo | sac | gat")
+                   help="distance | displacement | angle | nbr-displacement | "
+                   "est-displacement | ppo | sac | gat")
     g = e.add_mutually_exclusive_group(required=True)
     g.add_argument("--mission", choices=BUILTIN_MISSIONS, help="a built-in mission")
     g.add_argument("--scenario", help="a scenario TOML file")
-    e.add_argument("--policy", help="a training run directory (for a learned controller)")
+    e.add_argument("--policy", help="a training run directory (for a learned controller) or "
+                   "an estimator directory (est-displacement)")
     e.add_argument("--episodes", type=int, default=10)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--out", required=True, help="output directory (results.json)")
@@ -262,6 +280,17 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--help-config", action="store_true", help="list the config fields")
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=_cmd_train)
+
+    te = sub.add_parser("train-estimator", help="fit the link estimator of est-displacement "
+                        "by supervised regression (no RL)")
+    te.add_argument("--out", required=True, help="directory (estimator.safetensors, meta.json)")
+    te.add_argument("--encoder", help="gat (default) | entity | flatten")
+    te.add_argument("--seed", type=int)
+    te.add_argument("--scenario", help="training scenario (default train-tilt30)")
+    te.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a field of resform.learning.estimator.EstimatorConfig")
+    te.add_argument("--quiet", action="store_true")
+    te.set_defaults(func=_cmd_train_estimator)
 
     sw = sub.add_parser("sweep", help="train every seed x grid point (resumable; Ray)")
     sw.add_argument("--out", required=True, help="sweep directory (trials/, summary.json)")

@@ -16,8 +16,10 @@ CLASSICAL_NAMES = ("distance", "displacement", "angle")
 LEARNED_NAMES = ("ppo", "sac", "gat")
 #: Learning-free controllers beyond the paper's three (not in its table; ``--controllers``).
 EXTRA_CLASSICAL = ("nbr-displacement",)
+#: The displacement law on a learned link estimator (resform.learning.estimator).
+ESTIMATOR_NAMES = ("est-displacement",)
 DISPLAY = {"distance": "Distance", "displacement": "Displacement", "angle": "Angle",
-           "nbr-displacement": "Nbr-displacement",
+           "nbr-displacement": "Nbr-displacement", "est-displacement": "Est-displacement",
            "ppo": "PPO", "sac": "SAC", "gat": "GAT", "policy": "Policy"}
 
 
@@ -41,6 +43,14 @@ def make_controller(name: str, scenario: Scenario, policy_dir: str | Path | None
     """Build controller ``name`` for ``scenario`` (``policy_dir`` for a user's own run)."""
     if name in CLASSICAL:
         return CLASSICAL[name](scenario)
+    if name in ESTIMATOR_NAMES:
+        try:
+            from resform.learning.estimator import EstimatorDisplacementController
+        except ImportError as exc:
+            raise UnknownControllerError(
+                f"controller '{name}' needs the learning package, which is not available"
+            ) from exc
+        return EstimatorDisplacementController(scenario, policy_dir)
     if name in LEARNED_NAMES or policy_dir is not None:
         try:
             from resform.learning.policies import load_policy_controller
@@ -51,4 +61,4 @@ def make_controller(name: str, scenario: Scenario, policy_dir: str | Path | None
         return load_policy_controller(name, scenario, policy_dir)
     raise UnknownControllerError(
         f"unknown controller '{name}' (known: "
-        f"{', '.join(CLASSICAL_NAMES + EXTRA_CLASSICAL + LEARNED_NAMES)})")
+        f"{', '.join(CLASSICAL_NAMES + EXTRA_CLASSICAL + ESTIMATOR_NAMES + LEARNED_NAMES)})")
