@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import logging
 
 import pytest
 
@@ -61,3 +62,15 @@ def to_toml(d: dict) -> str:
             for item in v:
                 lines += [f"\n[[{k}]]"] + [f"{kk} = {val(x)}" for kk, x in item.items()]
     return "\n".join(lines) + "\n"
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    """A local Ray instance with 2 CPUs for a test module (the tests
+    that use Ray start it themselves, on loopback); stopped at the module's end."""
+    ray = pytest.importorskip("ray")
+    ray.init(address="local", num_cpus=2, include_dashboard=False,
+             logging_level=logging.WARNING, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+    assert not ray.is_initialized()

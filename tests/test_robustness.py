@@ -6,7 +6,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
-import logging
 
 import numpy as np
 import pytest
@@ -122,16 +121,6 @@ def test_worker_processes_give_the_serial_rows():
     assert [(r["axis"], r["controller"]) for r in serial] == [
         (a, c) for a, _ in SPREAD for c in ("displacement", "gat")]
     assert _spread_rows(workers=2) == serial
-
-
-@pytest.fixture(scope="module")
-def ray_local():
-    """A local Ray instance with 2 CPUs for this module; stopped at the end."""
-    ray = pytest.importorskip("ray")
-    ray.init(address="local", num_cpus=2, include_dashboard=False,
-             logging_level=logging.WARNING, log_to_driver=False)
-    yield ray
-    ray.shutdown()
 
 
 def test_ray_gives_the_serial_rows(ray_local):

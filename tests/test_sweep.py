@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import json
-import logging
 import os
 import shutil
 import signal
@@ -94,17 +93,6 @@ def test_local_sweep_grid_summary_and_kept_trials(tiny, tmp_path, capsys):
     assert got["seed1"]["status"] == "failed" and "holds another run" in got["seed1"]["error"]
     assert got["seed1"]["final_training_error"] is None
     assert "trial seed1: failed" in capsys.readouterr().err
-
-
-@pytest.fixture(scope="module")
-def ray_local():
-    """A local Ray instance with 2 CPUs for this module; stopped at the end."""
-    ray = pytest.importorskip("ray")
-    ray.init(address="local", num_cpus=2, include_dashboard=False,
-             logging_level=logging.WARNING, log_to_driver=False)
-    yield ray
-    ray.shutdown()
-    assert not ray.is_initialized()
 
 
 def test_ray_sweep_three_seeds(ray_local, tiny, tmp_path):
