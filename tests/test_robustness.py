@@ -152,3 +152,26 @@ def test_cli_refuses_bad_arguments(tmp_path, capsys):
     assert main(["robustness", "--out", str(tmp_path), "--workers", "0"]) == 2
     assert main(["robustness", "--out", str(tmp_path), "--episodes", "0"]) == 2
     assert not (tmp_path / "robustness.json").exists()
+
+
+def test_cli_runs_a_users_policy_under_its_own_name(tmp_path, capsys):
+    """``--policy NAME=DIR``: a policy directory (here the shipped GAT's own) gives the
+    shipped GAT's rows under the user's name; a bad pair is refused."""
+    from resform.learning.locate import shipped_dir
+
+    out = tmp_path / "mine"
+    gat_dir = str(shipped_dir() / "gat")
+    assert main(["robustness", "--out", str(out), "--axes", "loss", "--episodes", "1",
+                 "--controllers", "gat", "--policy", f"mine={gat_dir}", "--quiet",
+                 "--no-figures", "--workers", "1"]) == 0
+    rows = json.loads((out / "robustness.json").read_text())
+    mine = [r for r in rows if r["controller"] == "mine"]
+    gat = [r for r in rows if r["controller"] == "gat"]
+    assert len(mine) == len(gat) == 4
+    for a, b in zip(mine, gat, strict=True):
+        assert {k: v for k, v in a.items() if k != "controller"} == {
+            k: v for k, v in b.items() if k != "controller"}
+    assert main(["robustness", "--out", str(tmp_path / "x"), "--policy", "nodir"]) == 2
+    assert main(["robustness", "--out", str(tmp_path / "x"), "--policy",
+                 f"m={tmp_path / 'missing'}"]) == 2
+    assert "NAME=DIR" in capsys.readouterr().err

@@ -162,6 +162,20 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     from resform.evaluation.robustness import robustness
 
     controllers = args.controllers.split(",") if args.controllers else available_controllers()
+    policy_dirs = {}
+    for pair in args.policy or []:
+        name, sep, folder = pair.partition("=")
+        if not sep or not name or not folder:
+            print(f"resform robustness: --policy expects NAME=DIR, got {pair!r}",
+                  file=sys.stderr)
+            return 2
+        if not Path(folder).exists():
+            print(f"resform robustness: --policy {name}: no such directory {folder}",
+                  file=sys.stderr)
+            return 2
+        policy_dirs[name] = folder
+        if name not in controllers:
+            controllers.append(name)
     axes = args.axes.split(",") if args.axes else None
     if args.workers is not None and args.workers < 1:
         print("resform robustness: --workers must be >= 1", file=sys.stderr)
@@ -175,7 +189,8 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
         rows = robustness(Path(args.out), controllers, axes, quick=args.quick,
                           episodes=args.episodes, seed=args.seed, workers=args.workers,
                           ray=args.ray is not None, figures=not args.no_figures,
-                          progress=not args.quiet, command=command)
+                          progress=not args.quiet, command=command,
+                          policy_dirs=policy_dirs)
     report = (Path(args.out) / "robustness.md").read_text()
     print("## " + report.split("\n## ")[1])  # the headline table
     print(f"{len(rows)} rows -> {args.out}/robustness.json, robustness.md, figures/ "
@@ -253,6 +268,9 @@ def build_parser() -> argparse.ArgumentParser:
     rb.add_argument("--controllers", help="comma-separated subset (default: all available)")
     rb.add_argument("--axes", help="comma-separated subset of the axes (default: all; "
                     "docs/robustness.md lists them)")
+    rb.add_argument("--policy", action="append", metavar="NAME=DIR",
+                    help="also evaluate your own policy (a training run, or an estimator "
+                    "directory for NAME est-displacement) under NAME; repeatable")
     rb.add_argument("--episodes", type=int, help="episodes per cell (default 10; 4 with --quick)")
     rb.add_argument("--seed", type=int, default=0, help="evaluation seed (spawns)")
     rb.add_argument("--workers", type=int, help="local worker processes (default: CPU count)")

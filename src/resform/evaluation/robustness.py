@@ -462,16 +462,18 @@ def _plot_axis(ax, a: Axis, rows: list[dict], controllers: Sequence[str]) -> Non
 def robustness(out: Path, controllers: Sequence[str], axes: Iterable[str] | None = None,
                quick: bool = False, episodes: int | None = None, seed: int = 0,
                workers: int | None = None, ray: bool = False, figures: bool = True,
-               progress: bool = True, command: str = "") -> list[dict]:
+               progress: bool = True, command: str = "",
+               policy_dirs: dict[str, str] | None = None) -> list[dict]:
     """Run the matrix and write ``robustness.json``, ``robustness.md`` and the figures.
 
-    ``episodes`` defaults to 10 (4 with ``quick``); ``workers`` to the CPU count."""
+    ``episodes`` defaults to 10 (4 with ``quick``); ``workers`` to the CPU count;
+    ``policy_dirs`` maps a controller name to a user's run or estimator directory."""
     t0 = time.perf_counter()
     cells = build_cells(axes, quick)
     episodes = episodes or (4 if quick else 10)
     workers = workers or (os.cpu_count() or 1)
     rows = run_matrix(controllers, cells, episodes, seed, workers=workers, ray=ray,
-                      progress=progress)
+                      policy_dirs=policy_dirs, progress=progress)
     out.mkdir(parents=True, exist_ok=True)
     (out / "robustness.json").write_text(json.dumps(rows, indent=1))
     wall = time.perf_counter() - t0
