@@ -214,6 +214,31 @@ def _cmd_train_estimator(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_compare(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from resform.evaluation.compare import Protocol, quick_protocol, run_compare
+    from resform.learning import sweep
+
+    proto = quick_protocol() if args.quick else Protocol()
+    changes: dict = {}
+    if args.seeds:
+        changes["seeds"] = tuple(sweep.parse_seeds(args.seeds))
+    if args.steps is not None:
+        changes["steps"] = args.steps
+    if args.variants:
+        changes["variants"] = tuple(args.variants.split(","))
+    if args.episodes is not None:
+        changes["episodes"] = args.episodes
+    proto = dataclasses.replace(proto, **changes)
+    report = run_compare(Path(args.out), proto, ray_address=args.ray,
+                         progress=not args.quiet)
+    print((Path(args.out) / "compare.md").read_text())
+    print(f"{len(report['variants'])} variants -> {args.out}/compare.json, compare.md, "
+          f"figures/ ({report['wall_s']:.0f} s)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="resform", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -298,6 +323,20 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--help-config", action="store_true", help="list the config fields")
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=_cmd_train)
+
+    cp = sub.add_parser("compare", help="the comparison protocol: every variant trained alike, "
+                        "selected on the validation set, judged on the missions and cells")
+    cp.add_argument("--out", required=True, help="directory (one sweep per variant, "
+                    "compare.json, compare.md, figures/); rerun to resume")
+    cp.add_argument("--quick", action="store_true",
+                    help="a tiny run of the whole machinery (CI; its numbers mean nothing)")
+    cp.add_argument("--variants", help="comma-separated subset of the variants")
+    cp.add_argument("--seeds", help="training seeds (default 0,1,2,3,4)")
+    cp.add_argument("--steps", type=int, help="agent-steps per trial (default 3,000,000)")
+    cp.add_argument("--episodes", type=int, help="evaluation episodes per scenario (default 10)")
+    cp.add_argument("--ray", metavar="ADDRESS|local", help="train the trials on Ray Tune")
+    cp.add_argument("--quiet", action="store_true")
+    cp.set_defaults(func=_cmd_compare)
 
     te = sub.add_parser("train-estimator", help="fit the link estimator of est-displacement "
                         "by supervised regression (no RL)")

@@ -1,0 +1,82 @@
+"""resform compare: the statistics, the protocol's selection (validation only) and
+evaluation (fresh seed, the selected seeds only), and the --quick run as CI runs it."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import pytest
+
+from resform.cli import main
+from resform.evaluation import compare as cmp
+
+
+def test_mean_ci_known_values():
+    s = cmp.mean_ci([1.0, 2.0, 3.0])
+    assert s["mean"] == 2.0 and s["n"] == 3
+    assert s["ci95"] == pytest.approx(4.303 * 1.0 / math.sqrt(3))
+    assert cmp.mean_ci([0.5])["ci95"] is None
+    with pytest.raises(ValueError):
+        cmp.mean_ci([1.0, float("nan")])
+    a, b = {"mean": 1.0, "ci95": 0.1}, {"mean": 1.3, "ci95": 0.1}
+    assert not cmp.overlap(a, b) and cmp.overlap(a, {"mean": 1.15, "ci95": 0.1})
+    assert cmp.overlap(a, {"mean": 9.0, "ci95": None})
+
+
+def test_selection_uses_the_validation_set_and_evaluation_the_selected_seeds(
+        tmp_path, monkeypatch):
+    """A fake evaluator: on the validation set the lr = 1e-3 runs score lower, on every
+    other scenario the lr = 3e-4 runs would. The protocol must pick lr = 1e-3 (what the
+    validation set says) and report the missions from those seeds only, at the fresh
+    evaluation seed."""
+    proto = dataclasses.replace(cmp.quick_protocol(), variants=("flatten-estimate",),
+                                grid={"lr": [3e-4, 1e-3]})
+    calls = []
+
+    def fake(run_dir, scenarios, episodes, seed, episode_steps=None):
+        calls.append((run_dir, seed, len(scenarios)))
+        fast = "lr=0.001" in run_dir
+        on_validation = seed == cmp.VALIDATION_SEED
+        e = (0.1 if fast else 0.5) if on_validation else (0.9 if fast else 0.2)
+        e += 0.01 * int(run_dir.split("seed")[1][0])  # differs by seed
+        return [{"formation_error": e, "collision_rate": 0.0} for _ in scenarios]
+
+    monkeypatch.setattr(cmp, "evaluate_policy", fake)
+    rep = cmp.run_compare(tmp_path / "c", proto, progress=False)
+    v = rep["variants"]["flatten-estimate"]
+    assert v["selected"] == {"lr": 0.001}
+    assert v["validation_score"]['{"lr": 0.001}'] < v["validation_score"]['{"lr": 0.0003}']
+    circle = v["missions"]["circle"]["formation_error"]
+    assert circle["values"] == pytest.approx([0.90, 0.91])  # the selected seeds, fresh seed
+    assert {s for _, s, _ in calls} == {cmp.VALIDATION_SEED, cmp.EVALUATION_SEED}
+    assert all("lr=0.001" in d for d, s, _ in calls if s == cmp.EVALUATION_SEED)
+
+
+def test_cli_quick_runs_the_protocol_and_resumes(tmp_path):
+    out = tmp_path / "cmp"
+    assert main(["compare", "--out", str(out), "--quick", "--quiet"]) == 0
+    first = json.loads((out / "compare.json").read_text())
+    assert set(first["variants"]) == {"gat-estimate", "flatten-estimate"}
+    for v in first["variants"].values():
+        assert v["seeds"] == [0, 1]
+        for fam in ("missions", "robustness"):
+            for stats in v[fam].values():
+                assert stats["formation_error"]["n"] == 2
+                assert math.isfinite(stats["formation_error"]["mean"])
+    md = (out / "compare.md").read_text()
+    assert "Selection (validation set only)" in md and "95 % CI" in md
+    assert (out / "figures" / "compare_missions.png").stat().st_size > 5_000
+    trial = next((out / "gat-estimate" / "trials").iterdir())
+    stamp = (trial / "config.json").stat().st_mtime_ns
+    assert main(["compare", "--out", str(out), "--quick", "--quiet"]) == 0  # resumes
+    assert (trial / "config.json").stat().st_mtime_ns == stamp  # nothing retrained
+    again = json.loads((out / "compare.json").read_text())
+    assert {k: v for k, v in again.items() if k != "wall_s"} == {
+        k: v for k, v in first.items() if k != "wall_s"}
+
+
+def test_cli_refuses_an_unknown_variant(tmp_path, capsys):
+    assert main(["compare", "--out", str(tmp_path), "--quick", "--variants", "bogus"]) == 2
+    assert "unknown variant" in capsys.readouterr().err
