@@ -31,7 +31,7 @@ import multiprocessing as mp
 import os
 import time
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -325,7 +325,7 @@ def run_matrix(controllers: Sequence[str], cells: Sequence[Cell], episodes: int,
     elif workers > 1:
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
             futures = {pool.submit(_evaluate_job, jobs[i]): i for i in order}
-            for fut in _as_completed(futures):
+            for fut in as_completed(futures):
                 rows[futures[fut]] = fut.result()
                 bar.update(1)
     else:
@@ -334,12 +334,6 @@ def run_matrix(controllers: Sequence[str], cells: Sequence[Cell], episodes: int,
             bar.update(1)
     bar.close()
     return [r for r in rows if r is not None]
-
-
-def _as_completed(futures: dict) -> Iterable:
-    from concurrent.futures import as_completed
-
-    return as_completed(futures)
 
 
 def _cost(cell: Cell) -> float:

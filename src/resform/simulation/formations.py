@@ -77,9 +77,8 @@ class _Base(Table):
     plane: Literal["horizontal", "vertical"] = "horizontal"
     heading: schema.Degrees = -90.0
 
-    def layout(self) -> list[tuple[float, float]]:
-        """The slots in the formation frame, ``(u, v)``: ``u`` to the left, ``v`` behind."""
-        raise NotImplementedError
+    # Each kind defines ``layout() -> list[(u, v)]``: its slots in the formation frame,
+    # ``u`` to the left, ``v`` behind (or up); :meth:`offsets` turns them into ENU.
 
     def params(self) -> dict[str, Any]:
         """Every parameter, defaults and derived values (``columns``, ``radius``) filled in."""
