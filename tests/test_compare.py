@@ -18,6 +18,9 @@ def test_mean_ci_known_values():
     assert s["mean"] == 2.0 and s["n"] == 3
     assert s["ci95"] == pytest.approx(4.303 * 1.0 / math.sqrt(3))
     assert cmp.mean_ci([0.5])["ci95"] is None
+    assert cmp.mean_ci([0.5], point=True)["ci95"] == 0.0  # a learning-free row
+    with pytest.raises(ValueError):
+        cmp.mean_ci([0.5, 0.6], point=True)
     with pytest.raises(ValueError):
         cmp.mean_ci([1.0, float("nan")])
     a, b = {"mean": 1.0, "ci95": 0.1}, {"mean": 1.3, "ci95": 0.1}
@@ -32,10 +35,11 @@ def test_selection_uses_the_validation_set_and_evaluation_the_selected_seeds(
     validation set says) and report the missions from those seeds only, at the fresh
     evaluation seed."""
     proto = dataclasses.replace(cmp.quick_protocol(), variants=("flatten-estimate",),
-                                grid={"lr": [3e-4, 1e-3]})
+                                grids={"ppo": {"lr": [3e-4, 1e-3]}}, seeds=(0, 1, 2),
+                                tune_seeds=2)
     calls = []
 
-    def fake(run_dir, scenarios, episodes, seed, episode_steps=None):
+    def fake(run_dir, scenarios, episodes, seed, episode_steps=None, controller="policy"):
         calls.append((run_dir, seed, len(scenarios)))
         fast = "lr=0.001" in run_dir
         on_validation = seed == cmp.VALIDATION_SEED
@@ -49,22 +53,34 @@ def test_selection_uses_the_validation_set_and_evaluation_the_selected_seeds(
     assert v["selected"] == {"lr": 0.001}
     assert v["validation_score"]['{"lr": 0.001}'] < v["validation_score"]['{"lr": 0.0003}']
     circle = v["missions"]["circle"]["formation_error"]
-    assert circle["values"] == pytest.approx([0.90, 0.91])  # the selected seeds, fresh seed
+    # the selected point's seeds only (the third trained in the second stage), fresh seed
+    assert circle["values"] == pytest.approx([0.90, 0.91, 0.92])
+    assert v["seeds"] == [0, 1, 2] and rep["complete"]
+    assert v["pick"]["seed"] == 0  # the seed rule: lowest validation score
+    trials = {p.name for p in (tmp_path / "c" / "flatten-estimate" / "trials").iterdir()}
+    assert trials == {"seed0__lr=0.0003", "seed1__lr=0.0003", "seed0__lr=0.001",
+                      "seed1__lr=0.001", "seed2__lr=0.001"}  # stage 2: the chosen point only
     assert {s for _, s, _ in calls} == {cmp.VALIDATION_SEED, cmp.EVALUATION_SEED}
     assert all("lr=0.001" in d for d, s, _ in calls if s == cmp.EVALUATION_SEED)
+    n_calls = len(calls)
+    cmp.run_compare(tmp_path / "c", proto, progress=False)  # a rerun reads the cache
+    assert len(calls) == n_calls
 
 
 def test_cli_quick_runs_the_protocol_and_resumes(tmp_path):
     out = tmp_path / "cmp"
     assert main(["compare", "--out", str(out), "--quick", "--quiet"]) == 0
     first = json.loads((out / "compare.json").read_text())
-    assert set(first["variants"]) == {"gat-estimate", "flatten-estimate"}
-    for v in first["variants"].values():
-        assert v["seeds"] == [0, 1]
+    assert set(first["variants"]) == set(cmp.ALL_VARIANTS) and first["complete"]
+    for name, v in first["variants"].items():
+        fixed = name in cmp.CLASSICAL_VARIANTS
+        assert v["seeds"] == ([None] if fixed else [0, 1])
         for fam in ("missions", "robustness"):
             for stats in v[fam].values():
-                assert stats["formation_error"]["n"] == 2
+                assert stats["formation_error"]["n"] == (1 if fixed else 2)
                 assert math.isfinite(stats["formation_error"]["mean"])
+                assert stats["formation_error"]["point"] == fixed
+                assert stats["formation_error"]["ci95"] is not None  # two seeds or a point
     md = (out / "compare.md").read_text()
     assert "Selection (validation set only)" in md and "95 % CI" in md
     assert (out / "figures" / "compare_missions.png").stat().st_size > 5_000
@@ -75,6 +91,21 @@ def test_cli_quick_runs_the_protocol_and_resumes(tmp_path):
     again = json.loads((out / "compare.json").read_text())
     assert {k: v for k, v in again.items() if k != "wall_s"} == {
         k: v for k, v in first.items() if k != "wall_s"}
+
+
+def test_no_train_reports_what_is_trained_so_far(tmp_path):
+    """Seed-major order and a partial report: with one of two seeds trained, --no-train
+    reports that seed alone and says the report is partial."""
+    proto = dataclasses.replace(cmp.quick_protocol(), variants=("flatten-estimate", "est-gat"),
+                                seeds=(0,))
+    cmp.run_compare(tmp_path / "c", proto, progress=False)
+    two = dataclasses.replace(proto, seeds=(0, 1))
+    rep = cmp.run_compare(tmp_path / "c", two, progress=False, train=False)
+    assert not rep["complete"]
+    assert rep["variants"]["flatten-estimate"]["seeds"] == [0]
+    assert rep["variants"]["est-gat"]["seeds"] == [0]
+    assert "**Partial**" in (tmp_path / "c" / "compare.md").read_text()
+    assert not (tmp_path / "c" / "flatten-estimate" / "trials" / "seed1__lr=0.0003").exists()
 
 
 def test_cli_refuses_an_unknown_variant(tmp_path, capsys):

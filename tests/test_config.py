@@ -100,7 +100,9 @@ def test_shipped_runs_configs_load_as_the_shipped_recipe():
 
     for name, want in shipped_configs().items():
         meta = json.loads((shipped_dir() / name / "meta.json").read_text())
-        for run in meta["runs"]:
+        runs = meta.get("runs") or [  # a policy shipped by resform compare: its pick
+            {"seed": meta["weights_from_seed"], "config": meta["run_config"]}]
+        for run in runs:
             got = saved_config_from_dict(run["config"])
             # the rollout's layout (envs x horizon, simulator, staggering) may differ from
             # today's defaults when the weights predate them; everything else is the recipe

@@ -230,12 +230,15 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         changes["variants"] = tuple(args.variants.split(","))
     if args.episodes is not None:
         changes["episodes"] = args.episodes
+    if args.grid:
+        changes["grids"] = {**proto.grids, "ppo": sweep.parse_grid(args.grid)}
     proto = dataclasses.replace(proto, **changes)
     report = run_compare(Path(args.out), proto, ray_address=args.ray,
-                         progress=not args.quiet)
+                         progress=not args.quiet, train=not args.no_train)
     print((Path(args.out) / "compare.md").read_text())
     print(f"{len(report['variants'])} variants -> {args.out}/compare.json, compare.md, "
-          f"figures/ ({report['wall_s']:.0f} s)")
+          f"figures/ ({report['wall_s']:.0f} s)"
+          + ("" if report["complete"] else "; partial: not every trial is trained"))
     return 0
 
 
@@ -334,6 +337,12 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--seeds", help="training seeds (default 0,1,2,3,4)")
     cp.add_argument("--steps", type=int, help="agent-steps per trial (default 3,000,000)")
     cp.add_argument("--episodes", type=int, help="evaluation episodes per scenario (default 10)")
+    cp.add_argument("--grid", action="append", metavar="KEY=V1,V2",
+                    help="replace the PPO variants' tuning grid (repeatable; default "
+                    "compare.GRIDS['ppo']; the report records the grid used)")
+    cp.add_argument("--no-train", action="store_true",
+                    help="train nothing: select and report on the trials already trained "
+                    "(a partial report says so)")
     cp.add_argument("--ray", metavar="ADDRESS|local", help="train the trials on Ray Tune")
     cp.add_argument("--quiet", action="store_true")
     cp.set_defaults(func=_cmd_compare)

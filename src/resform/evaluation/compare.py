@@ -2,31 +2,48 @@
 
 The protocol, all of it here:
 
-1. **Variants** (``VARIANTS``): encoder ``gat`` / ``entity`` / ``flatten`` x head ``concat``
-   (the paper's) / ``estimate`` + auxiliary loss (ours), all PPO on ``train-tilt30``, each
-   with the same agent-step budget (``--steps``, default 3 M).
-2. **Tuning** (``GRID``, chosen once for all variants before any run): learning rate x
-   ``std_final``; every grid point x every seed (``--seeds``, default 0-4) is a
-   ``resform sweep`` trial under ``DIR/<variant>/trials/`` (resumable: rerun the command).
-3. **Selection on the validation set only**: each trial's final policy flies the twelve
-   ``val-XX`` scenarios (``docs/scenarios.md``) at evaluation seed ``VALIDATION_SEED``; a
-   variant's grid point is the one with the lowest mean over its seeds of the mean e_f.
-4. **Evaluation on data nothing was tuned on**: the selected grid point's seeds fly the
-   seven missions and the robustness matrix's quick cells at ``EVALUATION_SEED`` (used
-   nowhere in training or selection).
+1. **Variants.** Reinforcement learners (``VARIANTS``): encoder ``gat`` / ``entity`` /
+   ``flatten`` x head ``concat`` (the paper's) / ``estimate`` + auxiliary loss (ours), PPO,
+   and SAC with the flatten encoder, all on ``train-tilt30`` with the same agent-step budget
+   (``--steps``, default 3 M) and the same rollout layout (``LAYOUT``). Beside them, rows
+   that use no reinforcement learning: ``est-<encoder>`` (the displacement law on a link
+   estimator fitted by regression, ``resform.learning.estimator``, one fit per seed, its
+   one recipe untuned) and ``nbr-displacement`` (learning-free: one row, no seeds).
+2. **Tuning** (``GRIDS``, chosen once before any run, one grid of four points per
+   algorithm): PPO learning rate x ``std_final``, SAC learning rate x initial entropy
+   coefficient. Two stages, so that the full protocol fits a night: every grid point
+   trains the first two seeds (``TUNE_SEEDS``); the point selected on them trains the
+   remaining seeds. Every trial is a ``resform sweep`` run directory under
+   ``DIR/<variant>/trials/`` (resumable: rerun the command).
+3. **Selection on the validation set only**: each trial flies the twelve ``val-XX``
+   scenarios (``docs/scenarios.md``) at evaluation seed ``VALIDATION_SEED``; a variant's
+   grid point is the one with the lowest mean over its tuning seeds of the mean e_f. The
+   *seed rule* of the shipped policies uses the same numbers: among the selected point's
+   seeds, the one with the lowest validation mean (``pick``).
+4. **Evaluation on data nothing was tuned on**: the selected point's seeds fly the seven
+   missions and the robustness matrix's quick cells at ``EVALUATION_SEED`` (used nowhere
+   in training or selection).
 5. **Report**: mean and 95 % confidence interval (Student t over training seeds) of e_f and
    cr per variant and mission or cell: ``DIR/compare.json``, ``DIR/compare.md``,
    ``DIR/figures/compare_missions.png`` and ``compare_robustness.png``. Two variants
-   differ only where their intervals do not overlap; the report says which.
+   differ only where their intervals do not overlap; the report says which. A
+   learning-free row is a point (no interval).
 
-``--quick`` (CI): two variants, one grid point, two seeds, a few hundred agent-steps of
-training on a tiny layout, two validation scenarios, two missions and two cells, one
-episode each: it checks the machinery, and its numbers mean nothing.
+Locally the trials train seed-major (every variant's first seed, then every variant's
+second, ...), so a run stopped early has evenly many seeds per variant; ``--no-train``
+reports what is done so far (``complete: false`` and the seeds each variant has). Every
+evaluation is cached in ``DIR/evals/`` (keyed by the scenarios, episodes, seed and the
+policy file), so a rerun only evaluates what is new.
+
+``--quick`` (CI): every variant and row, one grid point, two seeds, a few hundred
+agent-steps of training on a tiny layout, two validation scenarios, two missions and two
+cells, one episode each: it checks the machinery, and its numbers mean nothing.
 """
 
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 import math
 import time
@@ -45,17 +62,35 @@ from resform.simulation.scenario import (
     validate_scenario_dict,
 )
 
+#: The reinforcement learners: trainer and config fields on top of ``LAYOUT``.
 VARIANTS: dict[str, dict[str, Any]] = {
-    "gat-concat": {"encoder": "gat", "fuse": "concat"},
-    "gat-estimate": {"encoder": "gat", "fuse": "estimate", "aux_coef": 1.0},
-    "entity-concat": {"encoder": "entity", "fuse": "concat"},
-    "entity-estimate": {"encoder": "entity", "fuse": "estimate", "aux_coef": 1.0},
-    "flatten-concat": {"encoder": "flatten", "fuse": "concat"},
-    "flatten-estimate": {"encoder": "flatten", "fuse": "estimate", "aux_coef": 1.0},
+    "gat-concat": {"algo": "ppo", "encoder": "gat", "fuse": "concat"},
+    "gat-estimate": {"algo": "ppo", "encoder": "gat", "fuse": "estimate", "aux_coef": 1.0},
+    "entity-concat": {"algo": "ppo", "encoder": "entity", "fuse": "concat"},
+    "entity-estimate": {"algo": "ppo", "encoder": "entity", "fuse": "estimate",
+                        "aux_coef": 1.0},
+    "flatten-concat": {"algo": "ppo", "encoder": "flatten", "fuse": "concat"},
+    "flatten-estimate": {"algo": "ppo", "encoder": "flatten", "fuse": "estimate",
+                         "aux_coef": 1.0},
 }
-#: The tuning grid, the same for every variant (written before any comparison run).
-GRID: dict[str, list[Any]] = {"lr": [3e-4, 1e-3], "std_final": [0.05, 0.1]}
+#: The displacement law on a link estimator fitted by regression, one per encoder.
+ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",
+                                      "est-flatten": "flatten"}
+#: Learning-free rows (one evaluation, no training seeds).
+CLASSICAL_VARIANTS: tuple[str, ...] = ("nbr-displacement",)
+ALL_VARIANTS = (*VARIANTS, *ESTIMATOR_VARIANTS, *CLASSICAL_VARIANTS)
+
+#: The rollout layout of every PPO variant: the paper's 12,288-step buffer as 32
+#: environments x 64 decisions, staggered (docs/design.md, issue 11); SAC keeps its own.
+LAYOUT: dict[str, dict[str, Any]] = {"ppo": {"n_envs": 32, "horizon": 64, "stagger": True},
+                                     "sac": {}}
+#: The tuning grids, one per trainer, each of four points (written before any run).
+GRIDS: dict[str, dict[str, list[Any]]] = {
+    "ppo": {"lr": [3e-4, 1e-3], "std_final": [0.05, 0.1]},
+    "sac": {"lr": [3e-4, 1e-3], "init_entcoef": [0.5, 0.05]},
+}
 SEEDS = (0, 1, 2, 3, 4)
+TUNE_SEEDS = 2  # the first this many seeds train every grid point
 STEPS = 3_000_000
 VALIDATION_SEED = 500
 EVALUATION_SEED = 1000
@@ -66,11 +101,13 @@ EPISODES = 10
 class Protocol:
     """What one ``resform compare`` run does (the defaults are the protocol above)."""
 
-    variants: tuple[str, ...] = tuple(VARIANTS)
-    grid: dict[str, list[Any]] = field(default_factory=lambda: copy.deepcopy(GRID))
+    variants: tuple[str, ...] = ALL_VARIANTS
+    grids: dict[str, dict[str, list[Any]]] = field(default_factory=lambda: copy.deepcopy(GRIDS))
     seeds: tuple[int, ...] = SEEDS
+    tune_seeds: int = TUNE_SEEDS
     steps: int = STEPS
-    base: dict[str, Any] = field(default_factory=dict)
+    layout: dict[str, dict[str, Any]] = field(default_factory=lambda: copy.deepcopy(LAYOUT))
+    estimator: dict[str, Any] = field(default_factory=dict)  # EstimatorConfig fields
     validation: tuple[str, ...] = VALIDATION_SCENARIOS
     missions: tuple[str, ...] = BUILTIN_MISSIONS
     cells: tuple[str, ...] | None = None  # robustness axes (None: every quick cell)
@@ -82,10 +119,11 @@ class Protocol:
 
 
 def quick_protocol() -> Protocol:
+    tiny = {"n_envs": 2, "horizon": 8, "batch_size": 16, "hidden": 16}
     return Protocol(
-        variants=("gat-estimate", "flatten-estimate"), grid={"lr": [3e-4]}, seeds=(0, 1),
-        steps=96, base={"n_envs": 2, "horizon": 8, "batch_size": 16, "hidden": 16,
-                        "sim": "eager"},
+        grids={"ppo": {"lr": [3e-4]}, "sac": {"lr": [3e-4]}}, seeds=(0, 1), steps=96,
+        layout={"ppo": {**tiny, "sim": "eager"}, "sac": {**tiny, "warmup_steps": 16}},
+        estimator={"n_envs": 2, "episodes": 1, "epochs": 1, "batch_size": 4096},
         validation=("val-00", "val-09"), missions=("circle-no-attack", "circle"),
         cells=("dos-all", "spoof-bias"), episodes=1, episode_steps=100)
 
@@ -99,18 +137,22 @@ _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 
          2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
 
 
-def mean_ci(values: Sequence[float]) -> dict[str, Any]:
+def mean_ci(values: Sequence[float], point: bool = False) -> dict[str, Any]:
     """Mean and the half-width of its 95 % Student-t interval over ``values`` (training
-    seeds); ``ci95`` is ``None`` for a single value."""
+    seeds); ``ci95`` is ``None`` for a single value, and 0 for a ``point`` (a
+    learning-free row: there are no training seeds to vary)."""
     x = np.asarray(values, dtype=float)
     n = x.size
     if n == 0 or not np.isfinite(x).all():
         raise ValueError(f"mean_ci: need finite values, got {list(values)}")
-    half = None
+    if point and n != 1:
+        raise ValueError("mean_ci: a point is one value")
+    half = 0.0 if point else None
     if n > 1:
         t = _T975[n - 2] if n - 1 <= len(_T975) else 1.96
         half = float(t * x.std(ddof=1) / math.sqrt(n))
-    return {"mean": float(x.mean()), "ci95": half, "n": int(n), "values": [float(v) for v in x]}
+    return {"mean": float(x.mean()), "ci95": half, "n": int(n), "values": [float(v) for v in x],
+            "point": point}
 
 
 def overlap(a: dict[str, Any], b: dict[str, Any]) -> bool:
@@ -121,7 +163,7 @@ def overlap(a: dict[str, Any], b: dict[str, Any]) -> bool:
                 or b["mean"] + b["ci95"] < a["mean"] - a["ci95"])
 
 
-# --- evaluation of one trained policy ----------------------------------------------------
+# --- evaluation of one controller ----------------------------------------------------------
 
 def _scenario(source: str | dict, episode_steps: int | None):
     scen = (validate_scenario_dict(source, name=source["name"]) if isinstance(source, dict)
@@ -129,9 +171,12 @@ def _scenario(source: str | dict, episode_steps: int | None):
     return scen.with_(episode_steps=episode_steps) if episode_steps else scen
 
 
-def evaluate_policy(run_dir: str, scenarios: Sequence[str | dict], episodes: int, seed: int,
-                    episode_steps: int | None = None) -> list[dict[str, float]]:
-    """e_f and cr of the policy in ``run_dir`` on each scenario (one torch thread)."""
+def evaluate_policy(run_dir: str | None, scenarios: Sequence[str | dict], episodes: int,
+                    seed: int, episode_steps: int | None = None,
+                    controller: str = "policy") -> list[dict[str, float]]:
+    """e_f and cr of ``controller`` (by default the policy in ``run_dir``; an
+    ``est-displacement`` reads its estimator from ``run_dir``) on each scenario, one torch
+    thread."""
     import torch
 
     from resform.evaluation.controllers import make_controller
@@ -141,7 +186,7 @@ def evaluate_policy(run_dir: str, scenarios: Sequence[str | dict], episodes: int
     out = []
     for src in scenarios:
         scen = _scenario(src, episode_steps)
-        roll = run_episodes(scen, make_controller("policy", scen, run_dir), "policy",
+        roll = run_episodes(scen, make_controller(controller, scen, run_dir), controller,
                             episodes=episodes, seed=seed)
         s = roll.summary()
         out.append({"formation_error": s["formation_error"],
@@ -149,79 +194,246 @@ def evaluate_policy(run_dir: str, scenarios: Sequence[str | dict], episodes: int
     return out
 
 
-# --- the protocol --------------------------------------------------------------------------
+def _weights_stamp(source: str | None) -> list:
+    """What identifies the weights an evaluation read (size and mtime of each file)."""
+    if source is None:
+        return []
+    files = sorted(p for p in Path(source).rglob("*.safetensors")
+                   if "checkpoints" not in p.parts)
+    return [[p.name, p.stat().st_size, p.stat().st_mtime_ns] for p in files]
 
-def plan(out: Path, proto: Protocol) -> dict[str, list]:
-    """Every variant's sweep trials (checked configs; nothing is created)."""
+
+def cached_evaluation(cache: Path, job: Job, scenarios: Sequence[str | dict], episodes: int,
+                      seed: int, episode_steps: int | None) -> list[dict[str, float]]:
+    """:func:`evaluate_policy` for ``job``, read from ``cache`` when the same scenarios,
+    episodes, seed and weights were evaluated before."""
+    from resform.learning.checkpoint import atomic_write_text
+
+    key = hashlib.sha256(json.dumps(
+        [list(scenarios), episodes, seed, episode_steps, job.controller,
+         _weights_stamp(job.source)], sort_keys=True).encode()).hexdigest()[:16]
+    path = cache / job.variant / f"{job.name}.json"
+    store = json.loads(path.read_text()) if path.is_file() else {}
+    if key not in store:
+        store[key] = evaluate_policy(job.source, scenarios, episodes, seed, episode_steps,
+                                     controller=job.controller)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(path, json.dumps(store, indent=1))
+    return store[key]
+
+
+# --- the jobs: what each variant trains -----------------------------------------------------
+
+@dataclass
+class Job:
+    """One training seed (and grid point) of one variant, or a learning-free row."""
+
+    variant: str
+    name: str
+    seed: int | None
+    point: str  # the grid point as sorted JSON ("{}" without a grid)
+    source: str | None  # the run or estimator directory evaluated
+    controller: str
+    trial: Any = None  # the sweep Trial of a reinforcement learner
+
+    def done(self) -> bool:
+        from resform.learning import sweep
+        from resform.learning.estimator import ESTIMATOR_FILE
+
+        if self.trial is not None:
+            return sweep.initial_row(self.trial)["status"] == "done"
+        if self.controller == "est-displacement":
+            return (Path(self.source) / ESTIMATOR_FILE).is_file()
+        return True
+
+
+def _point(overrides: dict[str, Any]) -> str:
+    return json.dumps(overrides, sort_keys=True)
+
+
+def variant_kind(v: str) -> str:
+    if v in VARIANTS:
+        return "rl"
+    if v in ESTIMATOR_VARIANTS:
+        return "estimator"
+    if v in CLASSICAL_VARIANTS:
+        return "classical"
+    raise ValueError(f"compare: unknown variant {v!r} (known: {', '.join(ALL_VARIANTS)})")
+
+
+def rl_trials(out: Path, proto: Protocol, v: str, seeds: Sequence[int],
+              grid: dict[str, list[Any]] | None = None) -> list:
+    """The sweep trials of RL variant ``v`` for ``seeds`` on ``grid`` (default its
+    algorithm's whole grid); configs checked, nothing created."""
     from resform.learning import sweep
 
-    unknown = [v for v in proto.variants if v not in VARIANTS]
-    if unknown:
-        raise ValueError(f"compare: unknown variant {unknown} (known: {', '.join(VARIANTS)})")
-    return {v: sweep.plan_trials(out / v, "ppo",
-                                 {**proto.base, **VARIANTS[v], "total_steps": proto.steps},
-                                 list(proto.seeds), proto.grid) for v in proto.variants}
+    spec = dict(VARIANTS[v])
+    algo = spec.pop("algo")
+    base = {**proto.layout.get(algo, {}), **spec, "total_steps": proto.steps}
+    return sweep.plan_trials(out / v, algo, base, list(seeds),
+                             proto.grids[algo] if grid is None else grid)
 
 
-def _point(trial) -> str:
-    return json.dumps(trial.overrides, sort_keys=True)
+def jobs_for(out: Path, proto: Protocol, v: str, seeds: Sequence[int],
+             grid: dict[str, list[Any]] | None = None) -> list[Job]:
+    kind = variant_kind(v)
+    if kind == "rl":
+        return [Job(v, t.name, t.seed, _point(t.overrides), t.run_dir, "policy", t)
+                for t in rl_trials(out, proto, v, seeds, grid)]
+    if kind == "estimator":
+        return [Job(v, f"seed{s}", s, "{}", str((out / v / f"seed{s}").resolve()),
+                    "est-displacement") for s in seeds]
+    return [Job(v, "fixed", None, "{}", None, v)]
+
+
+def train_job(out: Path, proto: Protocol, job: Job, all_jobs: Sequence[Job],
+              progress: bool) -> None:
+    """Train ``job`` unless done (an RL trial through its variant's sweep, so that the
+    sweep's summary.json lists every trial of the variant)."""
+    if job.done():
+        return
+    if job.trial is not None:
+        from resform.learning import sweep
+
+        trials = [j.trial for j in all_jobs if j.variant == job.variant]
+        rows = sweep.run_sweep(out / job.variant, trials, progress=progress,
+                               only={job.name})
+        row = next(r for r in rows if r["trial"] == job.name)
+        if row["status"] != "done":
+            raise RuntimeError(f"compare: {job.variant} trial {job.name} {row['status']}: "
+                               f"{row.get('error')} (rerun the command to resume)")
+    elif job.controller == "est-displacement":
+        from resform.learning.estimator import estimator_config, train_estimator
+
+        cfg = estimator_config({**proto.estimator, "encoder": ESTIMATOR_VARIANTS[job.variant],
+                                "seed": job.seed})
+        train_estimator(cfg, Path(job.source), progress=progress)
+
+
+def _train_all(out: Path, proto: Protocol, jobs: Sequence[Job], all_jobs: Sequence[Job],
+               ray_address: str | None, progress: bool) -> None:
+    """Train ``jobs``: on Ray, each variant's trials as one Tune run; locally seed-major."""
+    if ray_address is not None:
+        from resform.learning import sweep
+
+        for v in dict.fromkeys(j.variant for j in jobs if j.trial is not None):
+            names = {j.name for j in jobs if j.variant == v}
+            sweep.run_sweep(out / v, [j.trial for j in all_jobs if j.variant == v],
+                            ray_address=ray_address, progress=progress, only=names)
+        jobs = [j for j in jobs if j.trial is None]
+    order = {s: i for i, s in enumerate(proto.seeds)}
+    for job in sorted(jobs, key=lambda j: order.get(j.seed, -1)):  # stable: seed-major
+        train_job(out, proto, job, all_jobs, progress)
+
+
+# --- the protocol --------------------------------------------------------------------------
+
+def plan(out: Path, proto: Protocol) -> dict[str, list[Job]]:
+    """Every variant's first-stage jobs (every grid point x the tuning seeds; the seeds of
+    a row without a grid), configs checked; nothing is created."""
+    for v in proto.variants:
+        variant_kind(v)
+    if len(set(proto.variants)) != len(proto.variants):
+        raise ValueError(f"compare: a variant is given twice in {list(proto.variants)}")
+    if proto.estimator:
+        from resform.learning.estimator import estimator_config
+
+        estimator_config({**proto.estimator, "encoder": "gat", "seed": 0})  # names a bad field
+    tune = proto.seeds[:proto.tune_seeds]
+    return {v: jobs_for(out, proto, v, tune if v in VARIANTS else proto.seeds)
+            for v in proto.variants}
+
+
+def _stats(results: dict[str, list[dict]], point: bool) -> dict[str, Any]:
+    return {k: {"formation_error": mean_ci([r["formation_error"] for r in rs], point),
+                "collision_rate": mean_ci([r["collision_rate"] for r in rs], point)}
+            for k, rs in results.items()}
 
 
 def run_compare(out: Path, proto: Protocol, ray_address: str | None = None,
-                progress: bool = True) -> dict[str, Any]:
-    """Train (or resume) every trial, select on the validation set, evaluate the
-    selection, and write ``compare.json``, ``compare.md`` and the figures."""
+                progress: bool = True, train: bool = True) -> dict[str, Any]:
+    """Train (or resume) every job, select on the validation set, evaluate the selection,
+    and write ``compare.json``, ``compare.md`` and the figures. With ``train=False`` only
+    what is already trained is selected and reported (``complete`` says whether that is
+    everything)."""
     from resform.learning import sweep
 
     t0 = time.perf_counter()
-    out = Path(out)
-    trials = plan(out, proto)
+    out = Path(out).resolve()
+    cache = out / "evals"
     cells = build_cells(proto.cells, quick=True)
-    for ts in trials.values():
-        sweep.preflight(ts)
-    report: dict[str, Any] = {"protocol": proto.as_dict(), "variants": {}}
-    for v, ts in trials.items():
-        rows = sweep.run_sweep(out / v, ts, ray_address=ray_address, progress=progress)
-        failed = [r["trial"] for r in rows if r["status"] != "done"]
-        if failed:
-            raise RuntimeError(f"compare: variant {v}: trials not done: {failed} "
-                               f"(rerun the command to resume them)")
-        # selection: validation only
+    stage1 = plan(out, proto)
+    for jobs in stage1.values():
+        sweep.preflight([j.trial for j in jobs if j.trial is not None])
+    first = [j for js in stage1.values() for j in js]
+    if train:
+        _train_all(out, proto, first, first, ray_address, progress)
+
+    def validation(job: Job) -> float:
+        res = cached_evaluation(cache, job, proto.validation, proto.episodes,
+                                VALIDATION_SEED, proto.episode_steps)
+        return float(np.mean([r["formation_error"] for r in res]))
+
+    # selection (validation only), then the second stage: the chosen point, every seed
+    chosen: dict[str, dict[str, Any]] = {}
+    final: dict[str, list[Job]] = {}
+    for v, jobs in stage1.items():
+        done = [j for j in jobs if j.done()]
+        if not done:
+            continue
         by_point: dict[str, list[float]] = {}
-        val_rows = {}
-        for t in ts:
-            res = evaluate_policy(t.run_dir, proto.validation, proto.episodes,
-                                  VALIDATION_SEED, proto.episode_steps)
-            val_rows[t.name] = [r["formation_error"] for r in res]
-            by_point.setdefault(_point(t), []).append(float(np.mean(val_rows[t.name])))
+        for j in done:
+            by_point.setdefault(j.point, []).append(validation(j))
         scores = {p: float(np.mean(s)) for p, s in by_point.items()}
-        chosen = min(scores, key=scores.get)
-        picked = [t for t in ts if _point(t) == chosen]
-        # evaluation: the seven missions and the robustness cells, fresh seed
+        best = min(scores, key=scores.get)
+        chosen[v] = {"selected": json.loads(best), "validation_score": scores}
+        if v in VARIANTS:
+            grid = {k: [x] for k, x in json.loads(best).items()}
+            final[v] = jobs_for(out, proto, v, proto.seeds, grid)
+        else:
+            final[v] = jobs
+    everything = first + [j for js in final.values() for j in js if j.name not in
+                          {f.name for f in stage1[j.variant]}]
+    if train:
+        second = [j for js in final.values() for j in js if not j.done()]
+        _train_all(out, proto, second, everything, ray_address, progress)
+        missing = [f"{j.variant}/{j.name}" for j in everything if not j.done()]
+        if missing:
+            raise RuntimeError(f"compare: not trained: {missing} (rerun the command to "
+                               "resume them)")
+
+    report: dict[str, Any] = {"protocol": proto.as_dict(), "variants": {}, "complete": True}
+    for v in proto.variants:
+        jobs = [j for j in final.get(v, []) if j.done()]
+        expected = len(final[v]) if v in final else len(stage1[v])
+        if len(jobs) < expected or v not in final:
+            report["complete"] = False
+        if not jobs:
+            report.setdefault("missing", []).append(v)
+            continue
+        val = {j.name: validation(j) for j in jobs}
         missions: dict[str, list[dict]] = {m: [] for m in proto.missions}
         cell_res: dict[str, list[dict]] = {c.name: [] for c in cells}
-        for t in picked:
-            for m, r in zip(proto.missions, evaluate_policy(
-                    t.run_dir, proto.missions, proto.episodes, EVALUATION_SEED,
+        for j in jobs:
+            for m, r in zip(proto.missions, cached_evaluation(
+                    cache, j, proto.missions, proto.episodes, EVALUATION_SEED,
                     proto.episode_steps), strict=True):
                 missions[m].append(r)
-            for c, r in zip(cells, evaluate_policy(
-                    t.run_dir, [c.scenario for c in cells], proto.episodes, EVALUATION_SEED,
+            for c, r in zip(cells, cached_evaluation(
+                    cache, j, [c.scenario for c in cells], proto.episodes, EVALUATION_SEED,
                     proto.episode_steps), strict=True):
                 cell_res[c.name].append(r)
-
-        def stats(results: dict[str, list[dict]]) -> dict[str, Any]:
-            return {k: {"formation_error": mean_ci([r["formation_error"] for r in rs]),
-                        "collision_rate": mean_ci([r["collision_rate"] for r in rs])}
-                    for k, rs in results.items()}
-
+        point = variant_kind(v) == "classical"
+        pick = min(jobs, key=lambda j: val[j.name])
         report["variants"][v] = {
-            "config": VARIANTS[v], "validation_score": scores, "selected": json.loads(chosen),
-            "validation_per_trial": val_rows, "seeds": [t.seed for t in picked],
-            "missions": stats(missions), "robustness": stats(cell_res)}
+            "kind": variant_kind(v), "config": VARIANTS.get(v) or ESTIMATOR_VARIANTS.get(v),
+            **chosen[v], "validation_per_trial": val,
+            "seeds": [j.seed for j in jobs], "pick": {"trial": pick.name, "seed": pick.seed,
+                                                      "source": pick.source},
+            "missions": _stats(missions, point), "robustness": _stats(cell_res, point)}
     report["wall_s"] = round(time.perf_counter() - t0, 1)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "compare.json").write_text(json.dumps(report, indent=1))
+    (out / "compare.json").write_text(json.dumps(report, indent=1, allow_nan=False))
     write_markdown(report, out)
     write_figures(report, out)
     return report
@@ -231,8 +443,24 @@ _LABEL = {"missions": "mission", "robustness": "cell"}
 
 
 def _cell(s: dict[str, Any]) -> str:
-    ci = "" if s["ci95"] is None else f" +- {s['ci95']:.3f}"
+    ci = "" if s["ci95"] is None or s.get("point") else f" +- {s['ci95']:.3f}"
     return f"{s['mean']:.3f}{ci}"
+
+
+def claims(report: dict[str, Any], family: str) -> list[str]:
+    """``"key: a < b"`` for every pair of variants whose e_f intervals do not overlap."""
+    vs = report["variants"]
+    names = list(vs)
+    keys = list(vs[names[0]][family]) if names else []
+    out = []
+    for k in keys:
+        for i, a in enumerate(names):
+            for b in names[i + 1:]:
+                sa, sb = vs[a][family][k]["formation_error"], vs[b][family][k]["formation_error"]
+                if not overlap(sa, sb):
+                    lo, hi = (a, b) if sa["mean"] < sb["mean"] else (b, a)
+                    out.append(f"{k}: {lo} < {hi}")
+    return out
 
 
 def write_markdown(report: dict[str, Any], out: Path) -> str:
@@ -240,13 +468,20 @@ def write_markdown(report: dict[str, Any], out: Path) -> str:
     cell, and for each pair of variants where their intervals do not overlap."""
     vs = report["variants"]
     names = list(vs)
-    lines = ["# Comparison", "", f"Protocol: `{json.dumps(report['protocol'])}`", "",
-             "## Selection (validation set only)", "",
-             "| variant | selected grid point | validation mean e_f per grid point |",
-             "| --- | --- | --- |"]
+    lines = ["# Comparison", ""]
+    if not report.get("complete", True):
+        lines += ["**Partial**: not every trial of the protocol is trained; the seeds each "
+                  "variant has are listed below." + (f" No trial yet: {report['missing']}."
+                                                     if report.get("missing") else ""), ""]
+    lines += [f"Protocol: `{json.dumps(report['protocol'])}`", "",
+              "## Selection (validation set only)", "",
+              "| variant | seeds | selected grid point | validation mean e_f per grid point "
+              "| pick (seed rule) |", "| --- | --- | --- | --- | --- |"]
     for v in names:
         pts = "; ".join(f"{p}: {s:.3f}" for p, s in vs[v]["validation_score"].items())
-        lines.append(f"| {v} | `{json.dumps(vs[v]['selected'])}` | {pts} |")
+        seeds = ",".join("-" if s is None else str(s) for s in vs[v]["seeds"])
+        lines.append(f"| {v} | {seeds} | `{json.dumps(vs[v]['selected'])}` | {pts} | "
+                     f"{vs[v]['pick']['trial']} |")
     for family in ("missions", "robustness"):
         keys = list(vs[names[0]][family]) if names else []
         lines += ["", f"## {family}: e_f (m), mean +- 95 % CI over training seeds", "",
@@ -256,16 +491,7 @@ def write_markdown(report: dict[str, Any], out: Path) -> str:
             lines.append(f"| {k} | " + " | ".join(
                 _cell(vs[v][family][k]["formation_error"]) for v in names) + " |")
         lines += ["", "Non-overlapping intervals (the only differences claimed):", ""]
-        claims = []
-        for k in keys:
-            for i, a in enumerate(names):
-                for b in names[i + 1:]:
-                    sa, sb = (vs[a][family][k]["formation_error"],
-                              vs[b][family][k]["formation_error"])
-                    if not overlap(sa, sb):
-                        lo, hi = (a, b) if sa["mean"] < sb["mean"] else (b, a)
-                        claims.append(f"- {k}: {lo} < {hi}")
-        lines += claims or ["- none"]
+        lines += [f"- {c}" for c in claims(report, family)] or ["- none"]
     text = "\n".join(lines) + "\n"
     (out / "compare.md").write_text(text)
     return text

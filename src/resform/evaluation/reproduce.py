@@ -23,6 +23,7 @@ from resform.evaluation.table import evaluate_grid, paper_table, write_figures, 
 from resform.simulation.scenario import BUILTIN_MISSIONS
 
 ATTACKED = tuple(m for m in BUILTIN_MISSIONS if m != "circle-no-attack")
+PAPER_COLUMNS = ("distance", "displacement", "angle", "ppo", "sac", "gat")
 
 
 def read_reward_curve(log: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -51,8 +52,25 @@ def reward_curves(policy_dirs: dict[str, Path]) -> dict[str, list[tuple[np.ndarr
     return curves
 
 
+def shipped_seed_stats(controllers: list[str]) -> dict[str, dict]:
+    """Each shipped controller's ``seed_mean_ci95`` (its meta.json, from resform compare)."""
+    from resform.learning.policies import shipped_dir
+
+    out = {}
+    for c in controllers:
+        meta = shipped_dir() / c / "meta.json"
+        if meta.is_file():
+            m = json.loads(meta.read_text())
+            if "seed_mean_ci95" in m:
+                out[c] = {"missions": m["seed_mean_ci95"],
+                          "evaluation_seed": m["evaluation_seed"], "seeds": m["seeds"]}
+    return out
+
+
 def check_targets(table: dict) -> list[str]:
-    """The project's bar for the shipped GAT (issue: GAT policy), as readable lines."""
+    """The project's bar for the shipped GAT (issue: GAT policy), as readable lines; the
+    GAT is compared with the paper's other controllers (the table's extra columns are
+    not the paper's)."""
     res, paper = table["results"], table["paper"]
     lines = []
     if not all("gat" in res[m] for m in res):
@@ -62,7 +80,8 @@ def check_targets(table: dict) -> list[str]:
         ok_ef = g["formation_error"] <= paper[m]["gat"][0]
         cr_cap = max(paper[m]["gat"][1], 0.005)
         ok_cr = g["collision_rate"] <= cr_cap
-        others = {c: s["formation_error"] for c, s in res[m].items() if c != "gat"}
+        others = {c: s["formation_error"] for c, s in res[m].items()
+                  if c != "gat" and c in PAPER_COLUMNS}
         best_other = min(others, key=others.get) if others else None
         ok_best = m not in ATTACKED or best_other is None or (
             g["formation_error"] < others[best_other])
@@ -84,11 +103,17 @@ def reproduce(out: Path, episodes: int = 10, seed: int = 0, progress: bool = Tru
 
     t0 = time.perf_counter()
     controllers = available_controllers()
+    # beyond the paper: the displacement law on a learned link estimator (when one ships)
+    # and on the neighbours' estimate, without learning (issue 13)
+    if (shipped_dir() / "est-displacement" / "estimator.safetensors").is_file():
+        controllers.append("est-displacement")
+    controllers.append("nbr-displacement")
     if policy_dirs:
         controllers += [c for c in policy_dirs if c not in controllers]
     rollouts = evaluate_grid(controllers, BUILTIN_MISSIONS, episodes, seed,
                              policy_dirs=policy_dirs, progress=progress, ray=ray)
-    md = write_table(rollouts, out)
+    md = write_table(rollouts, out, seed_stats=shipped_seed_stats(
+        [c for c in controllers if not (policy_dirs and c in policy_dirs)]))
     write_figures(rollouts, out / "figures")
     dirs = {n: shipped_dir() / n for n in ("gat", "ppo", "sac")}
     dirs.update(policy_dirs or {})

@@ -40,6 +40,7 @@ import numpy as np
 
 from resform.evaluation.controllers import DISPLAY, make_controller
 from resform.evaluation.rollout import Rollout, run_episodes
+from resform.provenance import git_commit
 from resform.simulation.scenario import load_scenario, scenario_to_dict, validate_scenario_dict
 
 BASE_MISSION = "circle"
@@ -345,21 +346,6 @@ def _cost(cell: Cell) -> float:
 
 
 # --- reports ---------------------------------------------------------------------------
-
-def git_commit() -> str:
-    """The checkout's commit (with ``+dirty`` for local changes), or ``unknown``."""
-    import subprocess
-
-    here = Path(__file__).resolve().parent
-    try:
-        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, text=True,
-                             capture_output=True, timeout=5, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=here, text=True, capture_output=True, timeout=5).stdout
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return sha + ("+dirty" if dirty.strip() else "")
-
 
 def _fmt(x: float | None) -> str:
     return "-" if x is None else f"{x:.3f}"

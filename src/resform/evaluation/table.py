@@ -72,8 +72,13 @@ def evaluate_grid(controllers: Iterable[str], missions: Iterable[str] = BUILTIN_
     return rollouts
 
 
-def write_table(rollouts: dict[str, dict[str, Rollout]], out: Path) -> str:
+def write_table(rollouts: dict[str, dict[str, Rollout]], out: Path,
+                seed_stats: dict[str, dict] | None = None) -> str:
     """Write table.md / table.csv / table.json into ``out``; return the markdown.
+
+    ``seed_stats``: controller -> its policy's ``seed_mean_ci95`` (shipped ``meta.json``,
+    written by ``resform compare``): the mean and 95 % interval of e_f over the variant's
+    training seeds at the protocol's evaluation seed, shown beside the shipped value.
 
     Raises:
         MetricError: a metric is NaN or infinite (before anything is written).
@@ -106,9 +111,22 @@ def write_table(rollouts: dict[str, dict[str, Rollout]], out: Path) -> str:
             p = paper.get(m, {}).get(c)
             if p is not None:
                 cell += f" ({p[0]:.4f} / {p[1]:.4f})"
+            st = (seed_stats or {}).get(c, {}).get("missions", {}).get(m)
+            if st is not None:
+                ef_s = st["formation_error"]
+                cell += (f" [{ef_s['n']} seeds: {ef_s['mean']:.4f}"
+                         + (f" +- {ef_s['ci95']:.4f}" if ef_s["ci95"] is not None else "")
+                         + "]")
             cells.append(cell)
         lines.append(f"| {MISSION_DISPLAY.get(m, m)} | " + " | ".join(cells) + " |")
     lines.append("")
+    if seed_stats:
+        lines.append("In square brackets: the mean +- 95 % CI of e_f over the training seeds "
+                     "of the policy's variant, at evaluation seed(s) " + ", ".join(sorted(
+                         {str(v["evaluation_seed"]) for v in seed_stats.values()}))
+                     + " (resform compare; the shipped weights are the seed the validation "
+                     "set picked).")
+        lines.append("")
     lines.append("Attacked fraction of follower-steps per mission: " + ", ".join(
         f"{MISSION_DISPLAY.get(m, m)} {summ[m][controllers[0]]['attacked_fraction']:.3f}"
         for m in missions) + " (first column's controller).")
@@ -127,7 +145,7 @@ def write_table(rollouts: dict[str, dict[str, Rollout]], out: Path) -> str:
                 w.writerow([m, c, f"{s['formation_error']:.6f}", f"{s['collision_rate']:.6f}",
                             f"{s['attacked_fraction']:.6f}", s["episodes"], p[0], p[1]])
     (out / "table.json").write_text(json.dumps(
-        {"results": summ, "paper": paper}, indent=1))
+        {"results": summ, "paper": paper, "seed_stats": seed_stats or {}}, indent=1))
     return md
 
 

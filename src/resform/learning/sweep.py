@@ -26,7 +26,7 @@ import itertools
 import json
 import math
 import re
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -249,11 +249,14 @@ def run_local(trials: Sequence[Trial], on_row: Callable[[dict[str, Any]], None],
 
 
 def run_sweep(out: str | Path, trials: Sequence[Trial], ray_address: str | None = None,
-              progress: bool = True) -> list[dict[str, Any]]:
-    """Run the unfinished ``trials`` (all checked by :func:`plan_trials`); returns the
-    summary rows (also in ``out/summary.json``)."""
+              progress: bool = True, only: Collection[str] | None = None
+              ) -> list[dict[str, Any]]:
+    """Run the unfinished ``trials`` (all checked by :func:`plan_trials`), or only those
+    named in ``only`` (the summary still lists them all); returns the summary rows (also in
+    ``out/summary.json``)."""
     summary = Summary(out, trials)
-    todo = [t for t in trials if summary.rows[t.name]["status"] != "done"]
+    todo = [t for t in trials if summary.rows[t.name]["status"] != "done"
+            and (only is None or t.name in only)]
     if todo and ray_address is None:
         run_local(todo, summary.update, progress=progress)
     elif todo:

@@ -30,6 +30,7 @@ and the flight-config loaders; :data:`TRAJECTORY_PARAMS` is derived from it.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable
 from typing import Any
@@ -193,13 +194,23 @@ def reference_table(trajs: tuple[Trajectory, ...], dt: float, steps: int) -> Any
 
     Returns:
         ``[K, steps + 1, 9]`` float32 torch tensor: ``f(t) - f(0)``, ``f'(t)``, ``f''(t)``
-        at ``t = k dt``.
+        at ``t = k dt``. A table is computed once per process and copied after that: the
+        forward-mode derivatives take about 25 ms per trajectory, and a training pool of
+        dozens of trajectories is built again for every trainer and evaluation.
     """
     import torch  # noqa: PLC0415
 
-    t = torch.arange(steps + 1, dtype=torch.float64) * dt
-    rows = []
-    for traj in trajs:
-        pos, vel, acc = evaluate(traj, t)
-        rows.append(torch.cat([pos - pos[:1], vel, acc], dim=-1))
-    return torch.stack(rows).to(torch.float32)
+    key = (tuple((tr.type, json.dumps(tr.params, sort_keys=True)) for tr in trajs), dt, steps)
+    if key not in _TABLES:
+        t = torch.arange(steps + 1, dtype=torch.float64) * dt
+        rows = []
+        for traj in trajs:
+            pos, vel, acc = evaluate(traj, t)
+            rows.append(torch.cat([pos - pos[:1], vel, acc], dim=-1))
+        if len(_TABLES) >= 64:  # a bounded cache: drop the oldest table
+            _TABLES.pop(next(iter(_TABLES)))
+        _TABLES[key] = torch.stack(rows).to(torch.float32)
+    return _TABLES[key].clone()
+
+
+_TABLES: dict[tuple, Any] = {}
