@@ -110,6 +110,32 @@ def test_exact_resume_sac(tiny, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_sac_normalises_like_ppo(tiny, tmp_path):
+    """SAC's actor and all four critics share one set of running statistics, fitted to the
+    observations seen (issue 13: the same mechanism as PPO), and the saved policy loads with
+    its normaliser; ``normalize = False`` keeps the old, identity inputs."""
+    from resform.learning.sac import build_sac_trainer
+
+    cfg = SACConfig(scenario=tiny, n_envs=2, sim="eager", batch_size=16, buffer_size=64,
+                    hidden=16, warmup_steps=12, steps_per_update=4.0, total_steps=60)
+    tr = build_sac_trainer(cfg)
+    for _ in range(5):
+        tr.env_step()
+        tr.learn()
+    norms = [tr.actor.net.norm_self] + [getattr(tr, n).norm_self
+                                        for n in ("q1", "q2", "q1_t", "q2_t")]
+    assert float(norms[0].count) == 5 * 2 * 3  # 5 decisions of 2 envs x 3 followers
+    assert all(torch.equal(n.mean, norms[0].mean) and torch.equal(n.var, norms[0].var)
+               for n in norms)
+    assert float(norms[0].var[0]) != 1.0  # fitted: no longer the identity
+    train_sac(cfg, tmp_path / "r", progress=False)
+    actor, meta = load_actor(tmp_path / "r")
+    assert meta["normalize"] == "1" and actor.net.normalize and float(actor.net.norm_self.count)
+    off = build_sac_trainer(cfg.replace(normalize=False))
+    off.env_step()
+    assert float(off.q1.norm_self.count) == 0 and not off.q1.normalize
+
+
 def test_refuses_to_overwrite_a_run(tiny, tmp_path):
     train_ppo(_ppo_cfg(tiny, 96), tmp_path / "r", progress=False)
     with pytest.raises(FileExistsError):

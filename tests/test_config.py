@@ -113,7 +113,8 @@ def test_shipped_runs_configs_load_as_the_shipped_recipe():
 
 def test_saved_config_names_its_trainer(tmp_path):
     assert saved_config_from_dict(config_to_dict(SACConfig())) == SACConfig()
-    assert saved_config_from_dict({"tau": 0.01}) == SACConfig(tau=0.01, sim="eager")
+    assert saved_config_from_dict({"tau": 0.01}) == SACConfig(tau=0.01, sim="eager",
+                                                              normalize=False)
     assert saved_config_from_dict({}) == PPOConfig(sim="eager", stagger=False)
     with pytest.raises(ConfigError, match="algo"):
         saved_config_from_dict({"algo": "dqn"})

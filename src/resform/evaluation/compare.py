@@ -72,6 +72,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "flatten-concat": {"algo": "ppo", "encoder": "flatten", "fuse": "concat"},
     "flatten-estimate": {"algo": "ppo", "encoder": "flatten", "fuse": "estimate",
                          "aux_coef": 1.0},
+    # the paper's SAC column, now with PPO's observation normalisation and budget
+    "sac-flatten": {"algo": "sac", "encoder": "flatten", "normalize": True},
 }
 #: The displacement law on a link estimator fitted by regression, one per encoder.
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",
@@ -119,10 +121,11 @@ class Protocol:
 
 
 def quick_protocol() -> Protocol:
-    tiny = {"n_envs": 2, "horizon": 8, "batch_size": 16, "hidden": 16}
+    tiny = {"n_envs": 2, "batch_size": 16, "hidden": 16}
     return Protocol(
         grids={"ppo": {"lr": [3e-4]}, "sac": {"lr": [3e-4]}}, seeds=(0, 1), steps=96,
-        layout={"ppo": {**tiny, "sim": "eager"}, "sac": {**tiny, "warmup_steps": 16}},
+        layout={"ppo": {**tiny, "horizon": 8, "sim": "eager"},
+                "sac": {**tiny, "buffer_size": 64, "warmup_steps": 16, "sim": "eager"}},
         estimator={"n_envs": 2, "episodes": 1, "epochs": 1, "batch_size": 4096},
         validation=("val-00", "val-09"), missions=("circle-no-attack", "circle"),
         cells=("dos-all", "spoof-bias"), episodes=1, episode_steps=100)

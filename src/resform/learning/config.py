@@ -157,6 +157,9 @@ class SACConfig(_Config):
                                  "(ML-Agents' steps_per_update)", ge=1e-3, le=1e6)
     init_entcoef: float = _f(0.5, "initial entropy coefficient (learned, target -|A|)",
                              ge=1e-8, le=1e6)
+    normalize: bool = _f(True, "running observation normalisation of the actor's and the "
+                         "critics' inputs, PPO's normaliser (ours; off in runs before "
+                         "issue 13, so that PPO and SAC compare with the same mechanism)")
     warmup_steps: int = _f(1000, "agent-steps of uniform random actions before learning "
                            "(ML-Agents' buffer_init_steps; the Table's 'Replay size 1000')",
                            ge=0, le=10**12)
@@ -215,7 +218,7 @@ def config_from_dict(cls: type[_Config], d: dict) -> Any:
 #: Fields added after runs were saved without them, each with the value that reproduces
 #: what the code that wrote such a run did (a run resumes as it started).
 ADDED_LATER: dict[str, dict[str, Any]] = {"ppo": {"sim": "eager", "stagger": False},
-                                          "sac": {"sim": "eager"}}
+                                          "sac": {"sim": "eager", "normalize": False}}
 
 
 def saved_config_from_dict(d: dict) -> TrainConfig:

@@ -247,14 +247,24 @@ class Critic(nn.Module):
 
 
 class QCritic(nn.Module):
-    """Action-value Q(o, a) for SAC: the trunk takes the action too."""
+    """Action-value Q(o, a) for SAC: the trunk takes the action too. Its observation inputs
+    are normalised as :class:`EncodedMLP`'s (``normalize``, the same running norms); the
+    action, already in [-1, 1], is not."""
 
-    def __init__(self, encoder: str, n_max: int, hidden: int = 256) -> None:
+    def __init__(self, encoder: str, n_max: int, hidden: int = 256,
+                 normalize: bool = False) -> None:
         super().__init__()
+        self.normalize = normalize
+        self.norm_self = RunningNorm(OBS_SELF_DIM)
+        self.norm_nbr = RunningNorm(OBS_NBR_DIM)
         self.encoder = make_encoder(encoder, OBS_SELF_DIM, OBS_NBR_DIM, n_max)
         self.trunk = mlp(OBS_SELF_DIM + self.encoder.out_dim + ACTION_DIM, hidden, 1)
 
+    _normalized = EncodedMLP._normalized
+    update_normalizer = EncodedMLP.update_normalizer
+
     def forward(self, self_obs: torch.Tensor, nbr: torch.Tensor, mask: torch.Tensor,
                 action: torch.Tensor) -> torch.Tensor:
+        self_obs, nbr = self._normalized(self_obs, nbr, mask)
         z = torch.cat([self_obs, self.encoder(self_obs, nbr, mask), action], dim=-1)
         return self.trunk(z).squeeze(-1)

@@ -37,7 +37,8 @@ def shipped_configs() -> dict[str, TrainConfig]:
         "ppo": PPOConfig(encoder="flatten", scenario="train-tilt30", std_final=0.05),
         # 10 updates of 1024 per 10 agent-steps cost ~5 ms per agent-step on 2 cores:
         # 3 M steps would take about 4 h per seed, so the SAC baseline trains 100 k.
-        "sac": SACConfig(encoder="flatten", total_steps=100_000, scenario="train-tilt30"),
+        "sac": SACConfig(encoder="flatten", total_steps=100_000, scenario="train-tilt30",
+                         normalize=False),
     }
 
 

@@ -6,7 +6,9 @@ gradient update is made per ``steps_per_update`` agent-steps (fractional credit 
 over). Each update: twin Q critics with target copies (Polyak ``tau``), the reparameterised
 Gaussian actor (the same :class:`Actor` as PPO: tanh mean, state-independent log-std, so
 evaluation and export are shared), and a learned entropy coefficient starting at
-``init_entcoef`` with target entropy ``-|A|``. Time-limit ends are bootstrapped
+``init_entcoef`` with target entropy ``-|A|``. With ``normalize`` (ours, on by
+default since issue 13) the actor's and the critics' observation inputs are normalised by
+PPO's running normaliser, updated with every new experience. Time-limit ends are bootstrapped
 (no terminal flag); the simulator clips actions to [-1, 1] and the critics see the
 clipped action.
 """
@@ -121,6 +123,10 @@ class SACTrainer:
         if self.out is None:
             self._reset_envs()
         obs = self.out.obs
+        if self.cfg.normalize:  # ML-Agents' normaliser: updated with each new experience;
+            # the target critics keep the same statistics as their online critics
+            for net in (self.actor.net, self.q1, self.q2, self.q1_t, self.q2_t):
+                net.update_normalizer(obs.self_obs, obs.nbr_obs, obs.nbr_mask)
         if self.steps_done < self.cfg.warmup_steps:
             action = torch.rand(obs.self_obs.shape[:-1] + (4,), generator=self.sample_gen) * 2 - 1
         else:
@@ -225,6 +231,7 @@ class SACTrainer:
         return {"algo": "sac", "encoder": self.cfg.encoder,
                 "n_max": str(self.params.scenario.n_max), "hidden": str(self.cfg.hidden),
                 "decision_period": str(self.cfg.decision_period),
+                "normalize": str(int(self.cfg.normalize)),
                 "v_max": str(self.params.scenario.dynamics.v_max),
                 "yaw_rate_max": str(self.params.scenario.dynamics.yaw_rate_max),
                 "steps": str(self.steps_done)}
@@ -278,9 +285,8 @@ def build_sac_trainer(cfg: SACConfig) -> SACTrainer:
     params = SimParams.from_scenario(scen)
     torch.manual_seed(cfg.seed)
     M = scen.n_max
-    actor = Actor(cfg.encoder, M, cfg.hidden)
-    q1, q2 = QCritic(cfg.encoder, M, cfg.hidden), QCritic(cfg.encoder, M, cfg.hidden)
-    q1_t, q2_t = QCritic(cfg.encoder, M, cfg.hidden), QCritic(cfg.encoder, M, cfg.hidden)
+    actor = Actor(cfg.encoder, M, cfg.hidden, normalize=cfg.normalize)
+    q1, q2, q1_t, q2_t = (QCritic(cfg.encoder, M, cfg.hidden, cfg.normalize) for _ in range(4))
     q1_t.load_state_dict(q1.state_dict())
     q2_t.load_state_dict(q2.state_dict())
     for p in list(q1_t.parameters()) + list(q2_t.parameters()):
