@@ -82,10 +82,11 @@ ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",
 CLASSICAL_VARIANTS: tuple[str, ...] = ("nbr-displacement",)
 ALL_VARIANTS = (*VARIANTS, *ESTIMATOR_VARIANTS, *CLASSICAL_VARIANTS)
 
-#: The rollout layout of every PPO variant: the paper's 12,288-step buffer as 32
-#: environments x 64 decisions, staggered (docs/design.md, issue 11); SAC keeps its own.
-LAYOUT: dict[str, dict[str, Any]] = {"ppo": {"n_envs": 32, "horizon": 64, "stagger": True},
-                                     "sac": {}}
+#: The rollout layout of every variant: the trainers' defaults (PPO: the paper's
+#: 12,288-step buffer as 16 environments x 128 decisions in step, the shipped recipe's).
+#: 32 x 64 staggered was the first choice, dropped before any counted run: issue 11 found
+#: that it changes the learning, and the shipped recipe is 16 x 128 (docs/compare.md).
+LAYOUT: dict[str, dict[str, Any]] = {"ppo": {}, "sac": {}}
 #: The tuning grids, one per trainer, each of four points (written before any run).
 GRIDS: dict[str, dict[str, list[Any]]] = {
     "ppo": {"lr": [3e-4, 1e-3], "std_final": [0.05, 0.1]},
