@@ -73,7 +73,8 @@ def main() -> int:
         "name": args.name, "variant": args.variant, "kind": v["kind"],
         "command": "python scripts/ship_from_compare.py " + " ".join(sys.argv[1:]),
         "shipped_at_commit": git_commit(),
-        "config": v["config"], "grid_point": v["selected"], "steps": proto["steps"],
+        "config": v["config"], "grid_point": v["selected"],
+        "steps": proto["steps"] if v["kind"] == "rl" else None,  # a fit has no RL budget
         "weights_from_seed": v["pick"]["seed"],
         "seed_selection": ("resform compare's seed rule: the lowest mean formation error "
                            f"over the validation set {proto['validation'][0]} .. "

@@ -83,6 +83,7 @@ def test_cli_quick_runs_the_protocol_and_resumes(tmp_path):
                 assert stats["formation_error"]["ci95"] is not None  # two seeds or a point
     md = (out / "compare.md").read_text()
     assert "Selection (validation set only)" in md and "95 % CI" in md
+    assert "## missions: cr, mean +- 95 % CI" in md  # collision rates beside e_f
     assert (out / "figures" / "compare_missions.png").stat().st_size > 5_000
     trial = next((out / "gat-estimate" / "trials").iterdir())
     stamp = (trial / "config.json").stat().st_mtime_ns

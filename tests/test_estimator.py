@@ -3,6 +3,8 @@ save / load, bad files, and the controller's law on known estimates."""
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 from conftest import to_toml
@@ -56,6 +58,8 @@ def test_the_fit_learns_and_is_saved(tiny):
     assert meta["holdout_loss"] is not None and meta["samples"] > 1000
     net, loaded = load_estimator(out)
     assert loaded["train_loss"] == meta["train_loss"] and not net.training
+    prov = json.loads((out / "provenance.json").read_text())  # the code that fitted it
+    assert prov["commit"] and prov["started"].endswith("Z")
     with pytest.raises(FileExistsError):  # nothing already saved is overwritten
         train_estimator(estimator_config(meta["config"]), out, progress=False)
 

@@ -488,13 +488,14 @@ def write_markdown(report: dict[str, Any], out: Path) -> str:
                      f"{vs[v]['pick']['trial']} |")
     for family in ("missions", "robustness"):
         keys = list(vs[names[0]][family]) if names else []
-        lines += ["", f"## {family}: e_f (m), mean +- 95 % CI over training seeds", "",
-                  f"| {_LABEL[family]} | " + " | ".join(names) + " |",
-                  "| --- |" + " --- |" * len(names)]
-        for k in keys:
-            lines.append(f"| {k} | " + " | ".join(
-                _cell(vs[v][family][k]["formation_error"]) for v in names) + " |")
-        lines += ["", "Non-overlapping intervals (the only differences claimed):", ""]
+        for metric, title in (("formation_error", "e_f (m)"), ("collision_rate", "cr")):
+            lines += ["", f"## {family}: {title}, mean +- 95 % CI over training seeds", "",
+                      f"| {_LABEL[family]} | " + " | ".join(names) + " |",
+                      "| --- |" + " --- |" * len(names)]
+            for k in keys:
+                lines.append(f"| {k} | " + " | ".join(
+                    _cell(vs[v][family][k][metric]) for v in names) + " |")
+        lines += ["", "Non-overlapping e_f intervals (the only differences claimed):", ""]
         lines += [f"- {c}" for c in claims(report, family)] or ["- none"]
     text = "\n".join(lines) + "\n"
     (out / "compare.md").write_text(text)
