@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
+import time
 from pathlib import Path
 
 
@@ -18,3 +20,13 @@ def git_commit() -> str:
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return sha + ("+dirty" if dirty.strip() else "")
+
+
+def write_provenance(out: Path, started: float | None = None) -> None:
+    """``out/provenance.json``: the commit that produced ``out`` and when it started
+    (``started``: a ``time.time()``, default now); shipped ``meta.json`` files quote it."""
+    from resform.learning.checkpoint import atomic_write_text
+
+    stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started))
+    atomic_write_text(Path(out) / "provenance.json",
+                      json.dumps({"commit": git_commit(), "started": stamp}, indent=1))

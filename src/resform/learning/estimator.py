@@ -40,7 +40,7 @@ from resform.learning.config import ConfigError, Encoder, _f
 from resform.learning.locate import CheckpointError, shipped_dir
 from resform.learning.networks import LINK_FIELDS, EncodedMLP
 from resform.learning.policies import fit_neighbour_buffer
-from resform.provenance import git_commit
+from resform.provenance import write_provenance
 from resform.simulation.core import SimParams, link_truth, reset, step
 from resform.simulation.observation import Measurements, PolicyObservation, policy_observation
 from resform.simulation.scenario import Scenario, load_scenario
@@ -160,10 +160,7 @@ def train_estimator(cfg: EstimatorConfig, out: Path, progress: bool = True) -> d
     _save({k: v for k, v in net.state_dict().items() if not k.startswith("trunk")},
           out / ESTIMATOR_FILE, {"format": FORMAT, "meta": json.dumps(meta)})
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
-    # the code that fitted it, where the shipped meta.json looks (as for a training run)
-    (out / "provenance.json").write_text(json.dumps(
-        {"commit": git_commit(), "started": time.strftime(
-            "%Y-%m-%dT%H:%M:%SZ", time.gmtime(time.time() - meta["wall_s"]))}, indent=1))
+    write_provenance(out, started=time.time() - meta["wall_s"])  # the code that fitted it
     return meta
 
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import csv
 import json
-import time
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -33,7 +32,7 @@ from resform.learning.checkpoint import (
     save_checkpoint,
 )
 from resform.learning.config import ConfigError, TrainConfig, config_to_dict, saved_config_from_dict
-from resform.provenance import git_commit
+from resform.provenance import write_provenance
 from resform.simulation.core import SimParams, SimState, StepOutput, reset
 from resform.simulation.observation import PolicyObservation
 
@@ -73,10 +72,7 @@ def start_run(out: Path, cfg: TrainConfig) -> None:
                               "continue it or choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "config.json", json.dumps(config_to_dict(cfg), indent=1))
-    # the code that trains the run (shipped policies' meta.json quote it)
-    atomic_write_text(out / "provenance.json", json.dumps(
-        {"commit": git_commit(), "started": time.strftime("%Y-%m-%dT%H:%M:%SZ",
-                                                          time.gmtime())}, indent=1))
+    write_provenance(out)  # the code that trains the run
 
 
 def checkpoint_updates(n_updates: int, n_checkpoints: int) -> set[int]:
