@@ -87,7 +87,7 @@ def main() -> int:
         "seeds": v["seeds"],
         "evaluation_seed": EVALUATION_SEED,
         "episodes": proto["episodes"],
-        "seed_mean_ci95": {m: {k: {x: st[k][x] for x in ("mean", "ci95", "n")}
+        "seed_mean_ci95": {m: {k: {x: st[k][x] for x in ("mean", "ci95", "n", "values")}
                                for k in ("formation_error", "collision_rate")}
                            for m, st in v["missions"].items()},
     }
