@@ -53,8 +53,18 @@ def main() -> int:
                          f"(has {', '.join(report['variants'])})")
     v = report["variants"][args.variant]
     pick = Path(v["pick"]["source"])
+    if not pick.is_dir():
+        raise SystemExit(f"{pick}: the pick's run directory is gone (runs/ is not kept); "
+                         f"retrain it with resform compare --out <that directory's compare "
+                         f"dir> --variants {args.variant} --seeds {v['pick']['seed']} and the "
+                         "same grid, then check that its validation score is the report's")
     sources = {s: pick.parent / name for s, name in zip(
         v["seeds"], v["validation_per_trial"], strict=True)}
+    # seeds whose run directories did not survive (a report merged from an earlier
+    # machine): their scores and figures are in the report, their logs are not
+    lost = sorted(s for s, src in sources.items() if not src.is_dir())
+    sources = {s: src for s, src in sources.items() if s not in lost}
+    merged_commit = report.get("merged", {}).get(args.variant, {}).get("commit")
     dest = Path(__file__).resolve().parents[1] / "src" / "resform" / "policies" / args.name
     tmp = dest.with_name(dest.name + ".new")
     if tmp.exists():
@@ -82,8 +92,13 @@ def main() -> int:
                            f"{VALIDATION_SEED}; no evaluation mission takes part"),
         "validation_mean_formation_error": dict(zip(
             [str(s) for s in v["seeds"]], v["validation_per_trial"].values(), strict=True)),
-        "trained_commit": {str(s): _commit(src, args.trained_at)
-                           for s, src in sources.items()},
+        "trained_commit": {**{str(s): _commit(src, args.trained_at)
+                              for s, src in sources.items()},
+                           **{str(s): {"commit": merged_commit or args.trained_at,
+                                       "from": "the report (the run directory is gone)"}
+                              for s in lost}},
+        "train_logs_missing": {"seeds": lost, "why": "their run directories did not "
+                               "survive the machine they trained on"} if lost else None,
         "seeds": v["seeds"],
         "evaluation_seed": EVALUATION_SEED,
         "episodes": proto["episodes"],

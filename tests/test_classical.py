@@ -108,3 +108,66 @@ def test_nbr_displacement_on_the_paper_missions():
     disp = run_episodes(load_scenario("circle"), DisplacementController(load_scenario("circle")),
                         "displacement", 10, seed=3).summary()["formation_error"]
     assert got["circle"] < 0.7 * disp, (got, disp)
+
+
+def _leader_sample(t: float, link_up: bool, radius: float = 2.0, omega: float = 1.0):
+    """One follower riding rigidly with a leader on a circle (p_1 = R (cos wt, sin wt, 0)):
+    its own velocity is the leader's, so p_i - p_1 stays (0.2, 1.1, 0)."""
+    from resform.simulation.observation import Measurements
+
+    c, s = torch.cos(torch.tensor(omega * t)), torch.sin(torch.tensor(omega * t))
+    v1 = radius * omega * torch.stack([-s, c, torch.tensor(0.0)])
+    a1 = -radius * omega ** 2 * torch.stack([c, s, torch.tensor(0.0)])
+    up = torch.tensor([[link_up]])
+    keep = lambda x: x.view(1, 1, 3) * float(link_up)  # noqa: E731 - blanked when jammed
+    none = torch.zeros(1, 1, 1, 3)
+    return Measurements(
+        ego_vel=v1.view(1, 1, 3), link_up=up, leader_rel=keep(torch.tensor([0.2, 1.1, 0.0])),
+        leader_vel=keep(v1), leader_acc=keep(a1), nbr_rel=none, nbr_vel=none,
+        nbr_offset=none, nbr_mask=torch.zeros(1, 1, 1, dtype=torch.bool),
+        nbr_index=-torch.ones(1, 1, 1, dtype=torch.int64),
+        offsets=torch.tensor([[0.0, 1.0, 0.0]])), v1, a1
+
+
+def test_pred_displacement_carries_a_turning_leader_through_a_blackout():
+    """Known answer: a leader on a 2 m circle at 1 rad/s, jammed after one sample for 5 s
+    (250 steps, 0.8 of a turn). The constant-turn-rate model is exact for it, so the
+    prediction stays on the true leader and the law is the linked one fed the true data."""
+    scen = load_scenario("circle")
+    pred, disp = CLASSICAL["pred-displacement"](scen), DisplacementController(scen)
+    m, _, _ = _leader_sample(0.0, True)
+    torch.testing.assert_close(pred.acceleration(m), disp.acceleration(m))  # linked: same law
+    for k in range(1, 251):
+        m, v1, a1 = _leader_sample(k * scen.dt, False)
+        got = pred.acceleration(m)
+    truth, _, _ = _leader_sample(250 * scen.dt, True)
+    torch.testing.assert_close(pred.state["rel"], truth.leader_rel, atol=1e-4, rtol=0)
+    torch.testing.assert_close(pred.state["vel"], v1.view(1, 1, 3), atol=1e-4, rtol=0)
+    torch.testing.assert_close(got, disp.acceleration(truth), atol=1e-3, rtol=0)
+    naive = disp.acceleration(m)  # the paper's law on the blanked data is far off
+    assert (naive - got).norm() > 3.0
+
+
+def test_pred_displacement_without_a_sample_is_the_displacement_law_and_reset_forgets():
+    scen = load_scenario("circle")
+    pred, disp = CLASSICAL["pred-displacement"](scen), DisplacementController(scen)
+    jammed, _, _ = _leader_sample(0.0, False)
+    torch.testing.assert_close(pred.acceleration(jammed), disp.acceleration(jammed))
+    pred.acceleration(_leader_sample(0.0, True)[0])  # a sample: now it predicts
+    assert (pred.acceleration(jammed) - disp.acceleration(jammed)).norm() > 1.0
+    pred.reset()  # a new batch of episodes: nothing remembered
+    torch.testing.assert_close(pred.acceleration(jammed), disp.acceleration(jammed))
+
+
+def test_pred_displacement_when_the_whole_swarm_is_jammed():
+    """Memory is what survives a whole-swarm blackout (issue 14): on the paper's Circle with
+    every follower in range jammed it more than halves the displacement law's error, where
+    the neighbour estimate of issue 13 is worse than both (its neighbours are jammed too)."""
+    from resform.simulation.scenario import _to_dict, validate_scenario_dict
+
+    raw = _to_dict(load_scenario("circle"))
+    raw["attackers"][0]["targets"] = "all"
+    scen = validate_scenario_dict(raw, name="circle-all-jammed")
+    ef = {c: run_episodes(scen, CLASSICAL[c](scen), c, 4, seed=3).summary()["formation_error"]
+          for c in ("displacement", "nbr-displacement", "pred-displacement")}
+    assert ef["pred-displacement"] < 0.5 * ef["displacement"] < ef["nbr-displacement"], ef

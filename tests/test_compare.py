@@ -112,3 +112,46 @@ def test_no_train_reports_what_is_trained_so_far(tmp_path):
 def test_cli_refuses_an_unknown_variant(tmp_path, capsys):
     assert main(["compare", "--out", str(tmp_path), "--quick", "--variants", "bogus"]) == 2
     assert "unknown variant" in capsys.readouterr().err
+
+
+def _report(variants: dict, **protocol) -> dict:
+    proto = {**cmp.Protocol().as_dict(), "variants": list(variants), **protocol}
+    return {"protocol": proto, "commit": "abc1234", "complete": True,
+            "variants": {v: {"kind": cmp.variant_kind(v), "tag": tag}
+                         for v, tag in variants.items()}}
+
+
+def test_merge_takes_the_variants_a_report_lacks_and_refuses_another_protocol(tmp_path):
+    earlier = tmp_path / "earlier.json"
+    earlier.write_text(json.dumps(_report({"gat-estimate": "old", "nbr-displacement": "old"})))
+    rep = _report({"nbr-displacement": "new", "flatten-concat": "new"})
+    cmp.merge_reports(rep, [earlier])
+    assert {v: e["tag"] for v, e in rep["variants"].items()} == {
+        "gat-estimate": "old", "flatten-concat": "new", "nbr-displacement": "new"}
+    assert list(rep["variants"]) == ["gat-estimate", "flatten-concat", "nbr-displacement"]
+    assert rep["merged"] == {"gat-estimate": {"file": str(earlier), "commit": "abc1234"}}
+
+    earlier.write_text(json.dumps(_report({"gat-estimate": "old"}, episodes=3)))
+    with pytest.raises(ValueError, match="protocol.episodes differs"):
+        cmp.merge_reports(_report({"flatten-concat": "new"}), [earlier])
+    other_grid = {**cmp.GRIDS, "ppo": {"lr": [1e-3]}}
+    earlier.write_text(json.dumps(_report({"gat-estimate": "old", "est-gat": "old"},
+                                          grids=other_grid)))
+    with pytest.raises(ValueError, match="gat-estimate was tuned on protocol.grids.ppo"):
+        cmp.merge_reports(_report({"flatten-concat": "new"}), [earlier])
+    rep = _report({"flatten-concat": "new"})  # a row without a grid does not care
+    earlier.write_text(json.dumps(_report({"est-gat": "old"}, grids=other_grid)))
+    assert "est-gat" in cmp.merge_reports(rep, [earlier])["variants"]
+
+
+def test_cli_merge_joins_an_earlier_run_into_one_table(tmp_path):
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert main(["compare", "--out", str(one), "--quick", "--quiet",
+                 "--variants", "nbr-displacement"]) == 0
+    assert main(["compare", "--out", str(two), "--quick", "--quiet", "--variants", "est-gat",
+                 "--seeds", "0", "--merge", str(one / "compare.json")]) == 0
+    rep = json.loads((two / "compare.json").read_text())
+    assert list(rep["variants"]) == ["est-gat", "nbr-displacement"]
+    assert rep["variants"]["nbr-displacement"] == json.loads(
+        (one / "compare.json").read_text())["variants"]["nbr-displacement"]
+    assert "`nbr-displacement` is taken from" in (two / "compare.md").read_text()

@@ -234,7 +234,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         changes["grids"] = {**proto.grids, "ppo": sweep.parse_grid(args.grid)}
     proto = dataclasses.replace(proto, **changes)
     report = run_compare(Path(args.out), proto, ray_address=args.ray,
-                         progress=not args.quiet, train=not args.no_train)
+                         progress=not args.quiet, train=not args.no_train,
+                         merge=args.merge or ())
     print((Path(args.out) / "compare.md").read_text())
     print(f"{len(report['variants'])} variants -> {args.out}/compare.json, compare.md, "
           f"figures/ ({report['wall_s']:.0f} s)"
@@ -249,7 +250,7 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("eval", help="evaluate one controller on one mission or scenario file")
     e.add_argument("--controller", required=True,
                    help="distance | displacement | angle | nbr-displacement | "
-                   "est-displacement | ppo | sac | gat")
+                   "pred-displacement | est-displacement | ppo | sac | gat")
     g = e.add_mutually_exclusive_group(required=True)
     g.add_argument("--mission", choices=BUILTIN_MISSIONS, help="a built-in mission")
     g.add_argument("--scenario", help="a scenario TOML file")
@@ -344,6 +345,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="train nothing: select and report on the trials already trained "
                     "(a partial report says so)")
     cp.add_argument("--ray", metavar="ADDRESS|local", help="train the trials on Ray Tune")
+    cp.add_argument("--merge", action="append", metavar="COMPARE_JSON",
+                    help="an earlier compare.json whose other variants join the report "
+                    "(its budget, scenarios, episodes and grids must match; repeatable)")
     cp.add_argument("--quiet", action="store_true")
     cp.set_defaults(func=_cmd_compare)
 

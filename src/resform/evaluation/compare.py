@@ -8,7 +8,8 @@ The protocol, all of it here:
    (``--steps``, default 3 M) and the same rollout layout (``LAYOUT``). Beside them, rows
    that use no reinforcement learning: ``est-<encoder>`` (the displacement law on a link
    estimator fitted by regression, ``resform.learning.estimator``, one fit per seed, its
-   one recipe untuned) and ``nbr-displacement`` (learning-free: one row, no seeds).
+   one recipe untuned) and the learning-free ``nbr-displacement`` and
+   ``pred-displacement`` (one row each, no seeds).
 2. **Tuning** (``GRIDS``, chosen once before any run, one grid of four points per
    algorithm): PPO learning rate x ``std_final``, SAC learning rate x initial entropy
    coefficient. Two stages, so that the full protocol fits a night: every grid point
@@ -79,7 +80,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",
                                       "est-flatten": "flatten"}
 #: Learning-free rows (one evaluation, no training seeds).
-CLASSICAL_VARIANTS: tuple[str, ...] = ("nbr-displacement",)
+CLASSICAL_VARIANTS: tuple[str, ...] = ("nbr-displacement", "pred-displacement")
 ALL_VARIANTS = (*VARIANTS, *ESTIMATOR_VARIANTS, *CLASSICAL_VARIANTS)
 
 #: The rollout layout of every variant: the trainers' defaults (PPO: the paper's
@@ -354,13 +355,61 @@ def _stats(results: dict[str, list[dict]], point: bool) -> dict[str, Any]:
             for k, rs in results.items()}
 
 
+#: Protocol fields two reports must share for their variants to sit in one table: the
+#: budget, layout, estimator recipe, scenarios and episodes (each variant lists its own
+#: seeds, and an RL variant's grid must equal the report's grid for its algorithm).
+MERGE_KEYS = ("steps", "layout", "estimator", "validation", "missions", "cells", "episodes",
+              "episode_steps")
+
+
+def merge_reports(report: dict[str, Any], earlier: Sequence[str | Path]) -> dict[str, Any]:
+    """Add to ``report`` every variant of the ``earlier`` ``compare.json`` files that it
+    lacks, so that a protocol run in pieces (several machines, several sessions whose run
+    directories are gone) gives one table. Each earlier file must share the protocol's
+    ``MERGE_KEYS`` and, for each RL variant taken, its algorithm's grid; a mismatch is an
+    error naming the field. The variants taken are listed in ``report["merged"]`` with
+    their file and the commit recorded there (``None`` for a report older than that
+    field)."""
+    proto = report["protocol"]
+    for path in earlier:
+        other = json.loads(Path(path).read_text())
+        for key in MERGE_KEYS:
+            if other["protocol"].get(key) != proto.get(key):
+                raise ValueError(f"compare --merge {path}: protocol.{key} differs "
+                                 f"({other['protocol'].get(key)!r} there, "
+                                 f"{proto.get(key)!r} here)")
+        for v, entry in other["variants"].items():
+            if v in report["variants"] or v in proto["variants"]:
+                continue  # what this run has (or was asked for) wins
+            if entry["kind"] == "rl":
+                algo = VARIANTS[v]["algo"]
+                if other["protocol"]["grids"][algo] != proto["grids"][algo]:
+                    raise ValueError(f"compare --merge {path}: {v} was tuned on "
+                                     f"protocol.grids.{algo} = "
+                                     f"{other['protocol']['grids'][algo]!r}, not "
+                                     f"{proto['grids'][algo]!r}")
+            report["variants"][v] = entry
+            report.setdefault("merged", {})[v] = {"file": str(path),
+                                                  "commit": other.get("commit")}
+            report["complete"] = report["complete"] and other.get("complete", False)
+    order = {v: i for i, v in enumerate(ALL_VARIANTS)}
+    report["variants"] = dict(sorted(report["variants"].items(), key=lambda kv: order[kv[0]]))
+    report["missing"] = [v for v in report.get("missing", []) if v not in report["variants"]]
+    if not report["missing"]:
+        report.pop("missing")
+    return report
+
+
 def run_compare(out: Path, proto: Protocol, ray_address: str | None = None,
-                progress: bool = True, train: bool = True) -> dict[str, Any]:
+                progress: bool = True, train: bool = True,
+                merge: Sequence[str | Path] = ()) -> dict[str, Any]:
     """Train (or resume) every job, select on the validation set, evaluate the selection,
     and write ``compare.json``, ``compare.md`` and the figures. With ``train=False`` only
     what is already trained is selected and reported (``complete`` says whether that is
-    everything)."""
+    everything). ``merge``: earlier ``compare.json`` files whose other variants join the
+    report (:func:`merge_reports`)."""
     from resform.learning import sweep
+    from resform.provenance import git_commit
 
     t0 = time.perf_counter()
     out = Path(out).resolve()
@@ -406,7 +455,8 @@ def run_compare(out: Path, proto: Protocol, ray_address: str | None = None,
             raise RuntimeError(f"compare: not trained: {missing} (rerun the command to "
                                "resume them)")
 
-    report: dict[str, Any] = {"protocol": proto.as_dict(), "variants": {}, "complete": True}
+    report: dict[str, Any] = {"protocol": proto.as_dict(), "commit": git_commit(),
+                              "variants": {}, "complete": True}
     for v in proto.variants:
         jobs = [j for j in final.get(v, []) if j.done()]
         expected = len(final[v]) if v in final else len(stage1[v])
@@ -435,6 +485,7 @@ def run_compare(out: Path, proto: Protocol, ray_address: str | None = None,
             "seeds": [j.seed for j in jobs], "pick": {"trial": pick.name, "seed": pick.seed,
                                                       "source": pick.source},
             "missions": _stats(missions, point), "robustness": _stats(cell_res, point)}
+    merge_reports(report, merge)
     report["wall_s"] = round(time.perf_counter() - t0, 1)
     out.mkdir(parents=True, exist_ok=True)
     (out / "compare.json").write_text(json.dumps(report, indent=1, allow_nan=False))
@@ -477,8 +528,12 @@ def write_markdown(report: dict[str, Any], out: Path) -> str:
         lines += ["**Partial**: not every trial of the protocol is trained; the seeds each "
                   "variant has are listed below." + (f" No trial yet: {report['missing']}."
                                                      if report.get("missing") else ""), ""]
-    lines += [f"Protocol: `{json.dumps(report['protocol'])}`", "",
-              "## Selection (validation set only)", "",
+    lines += [f"Protocol: `{json.dumps(report['protocol'])}`", ""]
+    merged = report.get("merged", {})
+    lines += [f"- `{v}` is taken from `{src['file']}` (commit "
+              f"{src['commit'] or 'not recorded'})." for v, src in merged.items()]
+    lines += [""] if merged else []
+    lines += ["## Selection (validation set only)", "",
               "| variant | seeds | selected grid point | validation mean e_f per grid point "
               "| pick (seed rule) |", "| --- | --- | --- | --- | --- |"]
     for v in names:

@@ -15,11 +15,12 @@ from resform.simulation.scenario import Scenario
 CLASSICAL_NAMES = ("distance", "displacement", "angle")
 LEARNED_NAMES = ("ppo", "sac", "gat")
 #: Learning-free controllers beyond the paper's three (not in its table; ``--controllers``).
-EXTRA_CLASSICAL = ("nbr-displacement",)
+EXTRA_CLASSICAL = ("nbr-displacement", "pred-displacement")
 #: The displacement law on a learned link estimator (resform.learning.estimator).
 ESTIMATOR_NAMES = ("est-displacement",)
 DISPLAY = {"distance": "Distance", "displacement": "Displacement", "angle": "Angle",
-           "nbr-displacement": "Nbr-displacement", "est-displacement": "Est-displacement",
+           "nbr-displacement": "Nbr-displacement", "pred-displacement": "Pred-displacement",
+           "est-displacement": "Est-displacement",
            "ppo": "PPO", "sac": "SAC", "gat": "GAT", "policy": "Policy"}
 
 
