@@ -1,0 +1,58 @@
+"""Print a robustness table from one or more ``robustness.json`` files, side by side.
+
+    .venv/bin/python scripts/robustness_columns.py docs/robustness_pred.json \
+        docs/robustness.json --controllers pred-displacement,displacement,nbr-displacement,gat
+
+Each axis's hardest tested value, e_f / cr per controller (rows of the same controller
+and cell must agree across files), then how many of the cells each controller has the
+lowest e_f in, and the lowest e_f among those with cr <= 0.005 (issue 14's bar): no
+figure in the docs is typed by hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+CR_BAR = 0.005
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("files", nargs="+", help="robustness.json files")
+    ap.add_argument("--controllers", required=True, help="comma-separated, in column order")
+    args = ap.parse_args()
+    cols = args.controllers.split(",")
+    by: dict[tuple, dict] = {}
+    for f in args.files:
+        for r in json.loads(Path(f).read_text()):
+            key = (r["controller"], r["axis"], str(r["value"]))
+            if r["controller"] not in cols:
+                continue
+            if key in by and abs(by[key]["formation_error"] - r["formation_error"]) > 1e-9:
+                raise SystemExit(f"{key}: the files disagree")
+            by[key] = r
+    cells = list(dict.fromkeys((a, v) for c, a, v in by if c == cols[0]))
+    axes = list(dict.fromkeys(a for a, _ in cells))
+    print("| axis | value | " + " | ".join(cols) + " |")
+    print("| --- | --- |" + " --- |" * len(cols))
+    for a in axes:
+        hard = [v for x, v in cells if x == a][-1]
+        print(f"| {a} | {hard} | " + " | ".join(
+            f"{by[(c, a, hard)]['formation_error']:.3f} / {by[(c, a, hard)]['collision_rate']:.3f}"
+            for c in cols) + " |")
+    lowest = dict.fromkeys(cols, 0)
+    safe = dict.fromkeys([*cols, "none"], 0)
+    for a, v in cells:
+        ef = {c: by[(c, a, v)]["formation_error"] for c in cols}
+        lowest[min(ef, key=ef.get)] += 1
+        ok = {c: e for c, e in ef.items() if by[(c, a, v)]["collision_rate"] <= CR_BAR}
+        safe[min(ok, key=ok.get) if ok else "none"] += 1
+    print(f"\n{len(cells)} cells. Lowest e_f: " + ", ".join(f"{c} {n}" for c, n in lowest.items()))
+    print(f"Lowest e_f among cr <= {CR_BAR}: " + ", ".join(f"{c} {n}" for c, n in safe.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
