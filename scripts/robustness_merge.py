@@ -1,0 +1,55 @@
+"""Replace some controllers' rows of a robustness matrix with a newer run's, and rewrite
+the report (a re-shipped policy needs its own rows only, not the whole matrix again).
+
+    .venv/bin/python scripts/robustness_merge.py docs/robustness.json \
+        runs/robustness-ppo/robustness.json --out runs/robustness-merged
+
+Every controller of the newer file replaces that controller's rows in the older one; the
+two must cover the same cells at the same episodes and seed (checked). Writes
+``robustness.json``, ``robustness.md`` (``resform.evaluation.robustness.write_markdown``)
+and the figures into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from resform.evaluation.robustness import write_figures, write_markdown
+from resform.provenance import git_commit
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("old", help="the robustness.json to update")
+    ap.add_argument("new", help="a robustness.json whose controllers replace the old rows")
+    ap.add_argument("--out", required=True, help="output directory")
+    args = ap.parse_args()
+    old = json.loads(Path(args.old).read_text())
+    new = json.loads(Path(args.new).read_text())
+    cell = lambda r: (r["axis"], str(r["value"]), r["episodes"], r["seed"])  # noqa: E731
+    replaced = sorted({r["controller"] for r in new})
+    cells = {cell(r) for r in old}
+    for c in replaced:
+        got = {cell(r) for r in new if r["controller"] == c}
+        if got != cells:
+            raise SystemExit(f"{args.new}: {c} covers {len(got)} cells, not the "
+                             f"{len(cells)} of {args.old} (same episodes and seed)")
+    controllers = list(dict.fromkeys(r["controller"] for r in old))
+    controllers += [c for c in replaced if c not in controllers]
+    rows = [r for r in old if r["controller"] not in replaced] + new
+    rows.sort(key=lambda r: controllers.index(r["controller"]))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "robustness.json").write_text(json.dumps(rows, indent=1))
+    header = (f"# Robustness matrix\n\n{args.old} with the rows of {', '.join(replaced)} "
+              f"from {args.new} (scripts/robustness_merge.py, commit {git_commit()}).")
+    write_markdown(rows, controllers, out, header)
+    write_figures(rows, controllers, out)
+    print(f"{len(rows)} rows ({', '.join(replaced)} replaced) -> {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
