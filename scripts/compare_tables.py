@@ -14,15 +14,11 @@ import argparse
 import json
 from pathlib import Path
 
+from resform.evaluation.compare import _cell as cell  # compare.md's own cell format
+
 SHORT = {"circle-no-attack": "CNA", "circle": "Circle", "z-direction": "Z",
          "x-direction": "X", "square": "Square", "figure-eight": "Fig-8",
          "lemniscate": "Lemniscate"}
-
-
-def cell(s: dict) -> str:
-    if s["ci95"] is None or s.get("point"):
-        return f"{s['mean']:.3f}"
-    return f"{s['mean']:.3f} +- {s['ci95']:.3f}"
 
 
 def table(report: dict, family: str, keys: list[str], variants: list[str], metric: str) -> str:

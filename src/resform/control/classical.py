@@ -63,6 +63,10 @@ class AccelerationController(ABC):
         """``p''_1 - k_v (v_i - v_1)`` with leader data from the (possibly jammed) link."""
         return meas.leader_acc - self.kv * (meas.ego_vel - meas.leader_vel)
 
+    def displacement_law(self, meas: Measurements) -> torch.Tensor:
+        """Eq. controller3 on the link's data as given (blanked when jammed)."""
+        return self.leader_terms(meas) - self.kp * (meas.leader_rel - meas.offsets)
+
 
 def reference_set(meas: Measurements) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The agents a follower can use: the leader over the link (slot 0, if up) and its sensed
@@ -93,7 +97,7 @@ class DisplacementController(AccelerationController):
     name = "displacement"
 
     def acceleration(self, meas: Measurements) -> torch.Tensor:
-        return self.leader_terms(meas) - self.kp * (meas.leader_rel - meas.offsets)
+        return self.displacement_law(meas)
 
 
 class DistanceController(AccelerationController):
@@ -144,7 +148,7 @@ class NeighbourDisplacementController(AccelerationController):
     name = "nbr-displacement"
 
     def acceleration(self, meas: Measurements) -> torch.Tensor:
-        linked = self.leader_terms(meas) - self.kp * (meas.leader_rel - meas.offsets)
+        linked = self.displacement_law(meas)
         w = meas.nbr_mask.to(meas.ego_vel.dtype).unsqueeze(-1)  # [B, F, M, 1]
         n = w.sum(dim=2)  # [B, F, 1]
         mean = lambda x: (w * x).sum(dim=2) / n.clamp_min(1.0)  # noqa: E731
@@ -222,8 +226,7 @@ class PredictiveDisplacementController(AccelerationController):
         acc = torch.linalg.cross(new["omega"], new["vel"])
         law = acc - self.kv * (meas.ego_vel - new["vel"]) - self.kp * (new["rel"] - meas.offsets)
         # linked, or jammed before any sample: the displacement law on what the link gives
-        blanked = self.leader_terms(meas) - self.kp * (meas.leader_rel - meas.offsets)
-        return torch.where(link | ~new["known"].unsqueeze(-1), blanked, law)
+        return torch.where(link | ~new["known"].unsqueeze(-1), self.displacement_law(meas), law)
 
 
 CLASSICAL = {
