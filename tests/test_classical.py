@@ -141,8 +141,8 @@ def test_pred_displacement_carries_a_turning_leader_through_a_blackout():
         m, v1, a1 = _leader_sample(k * scen.dt, False)
         got = pred.acceleration(m)
     truth, _, _ = _leader_sample(250 * scen.dt, True)
-    torch.testing.assert_close(pred.state["rel"], truth.leader_rel, atol=1e-4, rtol=0)
-    torch.testing.assert_close(pred.state["vel"], v1.view(1, 1, 3), atol=1e-4, rtol=0)
+    torch.testing.assert_close(pred.memory.rel, truth.leader_rel, atol=1e-4, rtol=0)
+    torch.testing.assert_close(pred.memory.vel, v1.view(1, 1, 3), atol=1e-4, rtol=0)
     torch.testing.assert_close(got, disp.acceleration(truth), atol=1e-3, rtol=0)
     naive = disp.acceleration(m)  # the paper's law on the blanked data is far off
     assert (naive - got).norm() > 3.0

@@ -29,6 +29,7 @@ from abc import ABC, abstractmethod
 
 import torch
 
+from resform.simulation import memory
 from resform.simulation.core import ACTION_DIM, velocity_time_constant
 from resform.simulation.observation import Measurements, PolicyObservation
 from resform.simulation.scenario import Scenario
@@ -162,24 +163,15 @@ class PredictiveDisplacementController(AccelerationController):
     """The displacement law on leader data dead-reckoned through a jamming (memory, no
     learning).
 
-    Linked: exactly :class:`DisplacementController`, and the link sample (r = p_i - p_1,
-    v_1, p''_1) is stored. Jammed: the stored sample is carried forward one control step
-    ``dt`` per call with a constant-turn-rate model of the leader, whose turn rate is fixed
-    at the last sample::
-
-        omega = v_1 x a_1 / |v_1|^2          (zero for a leader slower than 0.1 m/s)
-        v_1  <- Rodrigues(omega dt) v_1      (speed kept, heading turned)
-        a_1   = omega x v_1                  (the centripetal acceleration of that turn)
-        r    <- r + (v_i - v_1) dt           (trapezoid over the step; v_i measured)
-
-    The follower's own velocity comes from its own sensing, which the jammer does not cut.
-    A follower that has had no link sample yet has nothing to carry: it applies the law to
-    the blanked data, exactly :class:`DisplacementController` (whose pull towards the
-    offset flies it out of a jammer's range, where it gets a sample). The memory is
-    per (environment, follower); :meth:`reset` clears it (a new batch of episodes).
-
-    State shapes (B environments, F followers): ``rel``, ``vel``, ``omega``, ``ego_vel``
-    ``[B, F, 3]``; ``known`` ``[B, F]`` bool.
+    Linked: exactly :class:`DisplacementController`; the link sample is remembered.
+    Jammed: the law acts on the remembered leader data, carried forward one control step
+    ``dt`` per call with the constant-turn-rate model of :mod:`resform.simulation.memory`
+    (relative position, leader velocity, and the centripetal acceleration ``omega x v_1``
+    of the turn). A follower that has had no link sample yet has nothing to carry: it
+    applies the law to the blanked data, exactly :class:`DisplacementController` (whose
+    pull towards the offset flies it out of a jammer's range, where it gets a sample). The
+    memory is per (environment, follower); :meth:`reset` clears it (a new batch of
+    episodes).
     """
 
     name = "pred-displacement"
@@ -190,43 +182,15 @@ class PredictiveDisplacementController(AccelerationController):
         self.reset()
 
     def reset(self) -> None:
-        self.state: dict[str, torch.Tensor] | None = None
-
-    @staticmethod
-    def turn_rate(vel: torch.Tensor, acc: torch.Tensor) -> torch.Tensor:
-        """``omega = v x a / |v|^2`` ``[..., 3]`` (rad/s), zero where ``|v| < 0.1`` m/s."""
-        v2 = (vel * vel).sum(-1, keepdim=True)
-        return torch.where(v2 > 0.01, torch.linalg.cross(vel, acc) / v2.clamp_min(0.01),
-                           torch.zeros_like(vel))
-
-    def _propagate(self, st: dict[str, torch.Tensor], ego_vel: torch.Tensor
-                   ) -> dict[str, torch.Tensor]:
-        w = st["omega"]
-        rate = torch.linalg.vector_norm(w, dim=-1, keepdim=True)
-        k = w / rate.clamp_min(1e-9)
-        th = rate * self.dt
-        v = st["vel"]  # omega is normal to v, so Rodrigues loses its k (k . v) term
-        v_new = v * torch.cos(th) + torch.linalg.cross(k, v) * torch.sin(th)
-        rel = st["rel"] + 0.5 * ((ego_vel + st["ego_vel"]) - (v + v_new)) * self.dt
-        return {**st, "rel": rel, "vel": v_new, "ego_vel": ego_vel}
+        self.memory: memory.LeaderMemory | None = None
 
     def acceleration(self, meas: Measurements) -> torch.Tensor:
-        link = meas.link_up.unsqueeze(-1)  # [B, F, 1]
-        sample = {"rel": meas.leader_rel, "vel": meas.leader_vel,
-                  "omega": self.turn_rate(meas.leader_vel, meas.leader_acc),
-                  "ego_vel": meas.ego_vel}
-        st = self.state
-        if st is None or st["rel"].shape != meas.leader_rel.shape:
-            st = {**{k: torch.zeros_like(x) for k, x in sample.items()},
-                  "known": torch.zeros_like(meas.link_up)}
-        carried = self._propagate(st, meas.ego_vel)
-        new = {k: torch.where(link, sample[k], carried[k]) for k in sample}
-        new["known"] = st["known"] | meas.link_up
-        self.state = new
-        acc = torch.linalg.cross(new["omega"], new["vel"])
-        law = acc - self.kv * (meas.ego_vel - new["vel"]) - self.kp * (new["rel"] - meas.offsets)
+        mem = self.memory = memory.update(self.memory, meas, self.dt)
+        law = (memory.centripetal(mem) - self.kv * (meas.ego_vel - mem.vel)
+               - self.kp * (mem.rel - meas.offsets))
         # linked, or jammed before any sample: the displacement law on what the link gives
-        return torch.where(link | ~new["known"].unsqueeze(-1), self.displacement_law(meas), law)
+        return torch.where((meas.link_up | ~mem.known).unsqueeze(-1),
+                           self.displacement_law(meas), law)
 
 
 CLASSICAL = {

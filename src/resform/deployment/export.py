@@ -26,7 +26,7 @@ import torch
 from resform.learning.locate import file_sha256, resolve_policy_file
 from resform.learning.networks import Actor
 from resform.learning.policies import load_actor
-from resform.simulation.observation import OBS_NBR_DIM, OBS_SELF_DIM
+from resform.simulation.observation import OBS_NBR_DIM
 from resform.simulation.scenario import Dynamics
 
 INPUT_NAMES = ("self_obs", "nbr_obs", "nbr_mask")
@@ -52,7 +52,9 @@ def export_onnx(policy: str | Path, out: str | Path, opset: int = 18) -> Path:
     n_max = int(meta["n_max"])
     model = _MeanAction(actor).eval()
     b = 3
-    example = (torch.zeros(b, OBS_SELF_DIM), torch.zeros(b, n_max, OBS_NBR_DIM),
+    # o1 is [10], or [17] for a policy with leader memory (its columns computed outside
+    # the network, by the runtime, with resform.simulation.memory)
+    example = (torch.zeros(b, actor.net.self_dim), torch.zeros(b, n_max, OBS_NBR_DIM),
                torch.zeros(b, n_max, dtype=torch.bool))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -65,6 +67,7 @@ def export_onnx(policy: str | Path, out: str | Path, opset: int = 18) -> Path:
     dyn = Dynamics()
     info = {"encoder": meta["encoder"], "n_max": str(n_max), "algo": meta.get("algo", ""),
             "decision_period": meta.get("decision_period", "1"),
+            "memory": meta.get("memory", "0"),
             "v_max": meta.get("v_max", str(dyn.v_max)),
             "yaw_rate_max": meta.get("yaw_rate_max", str(dyn.yaw_rate_max)),
             "layout": LAYOUT_VERSION, "source": str(policy),

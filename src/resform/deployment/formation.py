@@ -37,6 +37,7 @@ from resform.deployment.flight_config import FlightConfig
 from resform.deployment.policy import OnnxPolicy
 from resform.deployment.pose import Pose
 from resform.deployment.safety import clip_velocity
+from resform.simulation import memory as leader_memory
 from resform.simulation.observation import (
     follower_self_mask,
     measure,
@@ -227,6 +228,10 @@ class FormationController:
         self._far = _FAR * (1.0 + np.arange(n))[:, None] * np.array([1.0, 0.0, 0.0])
         self._held: np.ndarray | None = None
         self._calls = 0
+        # A policy with leader memory: the runtime carries each follower's memory from tick
+        # to tick (dead-reckoned over the tick period), as the simulator's controller does.
+        self.memory: leader_memory.LeaderMemory | None = None
+        self.dt = 1.0 / cfg.control.control_hz
         self.warm_up()
 
     def warm_up(self, ticks: int = 3) -> None:
@@ -240,6 +245,7 @@ class FormationController:
             self.step(pos, np.zeros_like(pos), usable, pos[0], z, z)
         self._held = None
         self._calls = 0
+        self.memory = None
 
     def attacked(self, pos: np.ndarray) -> np.ndarray:
         """``[F]`` bool: follower jammed by a virtual attacker (on its measured position)."""
@@ -258,7 +264,8 @@ class FormationController:
             cmd = self.leader_command(pos[0], ref_p, ref_v)[None]
             e = np.zeros((0,), dtype=bool)
             return FormationOutput(cmd, e, e, np.zeros((0, 4), np.float32),
-                                   np.zeros((0, 10), np.float32), self._nbr.copy(),
+                                   np.zeros((0, getattr(self.policy, "self_dim", 10)), np.float32),
+                                   self._nbr.copy(),
                                    self._mask.copy())
         pos_obs = np.where(usable[:, None], pos, self._far)
         pos_obs = np.nan_to_num(pos_obs, nan=_FAR)
@@ -271,7 +278,11 @@ class FormationController:
         meas = measure(pos_t, vel_t, acc_t, link_up, self.offsets_all, self.cfg.comm_range,
                        self.n_meas, self_mask=self.self_mask)
         obs = policy_observation(meas, dual_mode=self.cfg.policy.dual_mode)
-        self_obs = obs.self_obs[0]
+        self_obs = obs.self_obs
+        if getattr(self.policy, "memory", False):
+            self.memory = leader_memory.update(self.memory, meas, self.dt)
+            self_obs = leader_memory.with_memory(self_obs, self.memory, meas.offsets)
+        self_obs = self_obs[0]
         self._nbr[:, :self.n_meas] = obs.nbr_obs[0]
         self._mask[:, :self.n_meas] = obs.nbr_mask[0]
         hold = self.cfg.policy.hold_ticks

@@ -74,7 +74,8 @@ def resolve_policy_onnx(source: str | Path, cache_dir: str | Path | None = None)
 
 
 class OnnxPolicy:
-    """The exported actor under onnxruntime (single-threaded by default): ``(self_obs [B, 10],
+    """The exported actor under onnxruntime (single-threaded by default): ``(self_obs [B, 10]
+    (or [B, 17] with leader memory, ``memory``),
     nbr_obs [B, n_max, 6], nbr_mask [B, n_max]) -> action [B, 4]`` in [-1, 1]."""
 
     def __init__(self, path: str | Path, threads: int = 1) -> None:
@@ -98,6 +99,10 @@ class OnnxPolicy:
         self.v_max = float(self.metadata.get("v_max", "3.0"))
         self.yaw_rate_max = float(self.metadata.get("yaw_rate_max", "1.5"))
         self.decision_period = int(self.metadata.get("decision_period", "1"))
+        # leader memory: the runtime appends its columns to o1 (resform.simulation.memory)
+        self.memory = self.metadata.get("memory", "0") == "1"
+        dim = inputs["self_obs"].shape[-1]
+        self.self_dim = dim if isinstance(dim, int) else (17 if self.memory else 10)
         self.output = self.session.get_outputs()[0].name
 
     def __call__(self, self_obs: np.ndarray, nbr_obs: np.ndarray,

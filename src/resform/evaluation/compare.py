@@ -5,7 +5,9 @@ The protocol, all of it here:
 1. **Variants.** Reinforcement learners (``VARIANTS``): encoder ``gat`` / ``entity`` /
    ``flatten`` x head ``concat`` (the paper's) / ``estimate`` + auxiliary loss (ours), PPO,
    and SAC with the flatten encoder, all on ``train-tilt30`` with the same agent-step budget
-   (``--steps``, default 3 M) and the same rollout layout (``LAYOUT``). Beside them, rows
+   (``--steps``, default 3 M) and the same rollout layout (``LAYOUT``); issue 14's pair
+   ``gat-memory`` (the leader memory, ``PPOConfig.memory``) and ``gat-estimate-blackout``
+   (the same without it) train on ``train-blackout`` instead. Beside them, rows
    that use no reinforcement learning: ``est-<encoder>`` (the displacement law on a link
    estimator fitted by regression, ``resform.learning.estimator``, one fit per seed, its
    one recipe untuned) and the learning-free ``nbr-displacement`` and
@@ -75,6 +77,12 @@ VARIANTS: dict[str, dict[str, Any]] = {
                          "aux_coef": 1.0},
     # the paper's SAC column, now with PPO's observation normalisation and budget
     "sac-flatten": {"algo": "sac", "encoder": "flatten", "normalize": True},
+    # issue 14: leader memory, and its control without memory, on the blackout pool
+    # (train-tilt30 + whole-swarm bursts); these two differ in `memory` only
+    "gat-estimate-blackout": {"algo": "ppo", "encoder": "gat", "fuse": "estimate",
+                              "aux_coef": 1.0, "scenario": "train-blackout"},
+    "gat-memory": {"algo": "ppo", "encoder": "gat", "fuse": "estimate", "aux_coef": 1.0,
+                   "memory": True, "scenario": "train-blackout"},
 }
 #: The displacement law on a link estimator fitted by regression, one per encoder.
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",

@@ -125,6 +125,10 @@ class PPOConfig(_Config):
                          "estimate): the link readout regresses the true slot error and "
                          "leader velocity from the neighbours, on every follower's data as "
                          "if jammed; 0 disables (ours)", ge=0.0, le=1e6)
+    memory: bool = _f(False, "leader memory (ours, issue 14): o1 gains the constant-turn-rate "
+                      "dead-reckoning of the last leader-link sample and its age (7 columns, "
+                      "resform.simulation.memory), so a follower jammed with no neighbour "
+                      "still has an estimate of the leader")
     log_every: int = _f(1, "write a CSV row every this many updates", ge=1)
 
     @model_validator(mode="after")

@@ -24,6 +24,7 @@ from torch import nn
 
 from resform.learning.encoders import make_encoder
 from resform.simulation.core import ACTION_DIM
+from resform.simulation.memory import MEMORY_DIM
 from resform.simulation.observation import OBS_NBR_DIM, OBS_SELF_DIM
 
 
@@ -77,6 +78,10 @@ class RunningNorm(nn.Module):
 #: observation it acts on is down: that is all the policy knows of the attack.
 LINK_FIELDS = slice(3, 9)
 LINK_FLAG = 9
+#: With ``memory``, o1 carries the leader memory's columns after these
+#: (:mod:`resform.simulation.memory`): remembered slot error and leader velocity, age.
+MEMORY_COLUMNS = slice(OBS_SELF_DIM, OBS_SELF_DIM + MEMORY_DIM)
+MEMORY_AGE = OBS_SELF_DIM + MEMORY_DIM - 1
 FUSE_MODES = ("concat", "estimate")
 
 
@@ -96,23 +101,34 @@ class EncodedMLP(nn.Module):
         (docs/design.md): a jammed follower fed the true link fields through a flag-down
         input tracked 1.5-4x worse than through the linked path, so the jammed mode
         reuses the linked controller.
+
+    ``memory`` (ours, issue 14): o1 carries the leader memory's seven columns
+    (``[B, F, 17]``, :mod:`resform.simulation.memory`), which the trunk sees. The encoder
+    sees the first ten only, as without memory. With ``estimate`` the link readout becomes
+    a small MLP of the encoder feature *and* the memory columns, so that it can weigh the
+    dead-reckoned leader data against the neighbours' by the memory's age, and it also
+    serves jammed followers with no neighbour but a remembered sample.
     """
 
     def __init__(self, encoder: str, n_max: int, out_dim: int, hidden: int = 256,
-                 normalize: bool = True, fuse: str = "concat") -> None:
+                 normalize: bool = True, fuse: str = "concat", memory: bool = False) -> None:
         super().__init__()
         if fuse not in FUSE_MODES:
             raise ValueError(f"fuse must be one of {FUSE_MODES}, not {fuse!r}")
         self.fuse = fuse
+        self.memory = memory
         self.normalize = normalize
-        self.norm_self = RunningNorm(OBS_SELF_DIM)
+        self.self_dim = OBS_SELF_DIM + (MEMORY_DIM if memory else 0)
+        self.norm_self = RunningNorm(self.self_dim)
         self.norm_nbr = RunningNorm(OBS_NBR_DIM)
         self.encoder = make_encoder(encoder, OBS_SELF_DIM, OBS_NBR_DIM, n_max)
-        trunk_in = OBS_SELF_DIM + (0 if fuse == "estimate" else self.encoder.out_dim)
+        trunk_in = self.self_dim + (0 if fuse == "estimate" else self.encoder.out_dim)
         self.trunk = mlp(trunk_in, hidden, out_dim)
         n_link = LINK_FIELDS.stop - LINK_FIELDS.start
-        self.link_readout = (nn.Linear(self.encoder.out_dim, n_link) if fuse == "estimate"
-                             else None)
+        self.link_readout: nn.Module | None = None
+        if fuse == "estimate":
+            self.link_readout = (mlp(self.encoder.out_dim + MEMORY_DIM, 64, n_link, layers=1)
+                                 if memory else nn.Linear(self.encoder.out_dim, n_link))
 
     def _load_from_state_dict(self, state_dict: dict, prefix: str, *args: Any) -> None:
         # the link readout was called ``fill`` when the shipped weights were saved
@@ -151,6 +167,7 @@ class EncodedMLP(nn.Module):
 
     def _encode_rows(self, self_obs: torch.Tensor, nbr: torch.Tensor,
                      mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        self_obs = self_obs[..., :OBS_SELF_DIM]  # the memory columns are not the encoder's
         if self.fuse == "estimate" and hasattr(self.encoder, "forward_with_aggregate"):
             return self.encoder.forward_with_aggregate(self_obs, nbr, mask)
         enc = self.encoder(self_obs, nbr, mask)
@@ -165,18 +182,34 @@ class EncodedMLP(nn.Module):
     def forward(self, self_obs: torch.Tensor, nbr: torch.Tensor,
                 mask: torch.Tensor) -> torch.Tensor:
         link = self_obs[..., LINK_FLAG:LINK_FLAG + 1]  # raw 1 / 0, before normalisation
+        source = self._has_source(self_obs, mask)
         self_obs, nbr = self._normalized(self_obs, nbr, mask)
         enc, feat = self._encode(self_obs, nbr, mask)
         if self.link_readout is not None:
-            est = self.link_readout(feat)
-            return self.trunk(self._estimated_self_obs(self_obs, est, link, mask))
+            est = self._readout(feat, self_obs)
+            return self.trunk(self._estimated_self_obs(self_obs, est, link, source))
         return self.trunk(torch.cat([self_obs, enc], dim=-1))
 
+    def _has_source(self, raw_self: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """``[..., 1]`` 1.0 where the estimate has something to go on: a neighbour, or (with
+        ``memory``) a remembered link sample (raw age feature below 1)."""
+        has = mask.any(dim=-1, keepdim=True)
+        if self.memory:
+            has = has | (raw_self[..., MEMORY_AGE:MEMORY_AGE + 1] < 1.0)
+        return has.to(raw_self.dtype)
+
+    def _readout(self, feat: torch.Tensor, self_obs: torch.Tensor) -> torch.Tensor:
+        assert self.link_readout is not None
+        if self.memory:
+            feat = torch.cat([feat, self_obs[..., MEMORY_COLUMNS]], dim=-1)
+        return self.link_readout(feat)
+
     def _estimated_self_obs(self, self_obs: torch.Tensor, est: torch.Tensor,
-                            link: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+                            link: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
         """``o1*`` of the ``estimate`` fusion (normalised units): rows that are jammed and
-        have a neighbour get the estimate in the link fields and the flag up."""
-        use = (1.0 - link) * mask.any(dim=-1, keepdim=True).to(self_obs.dtype)  # [..., 1]
+        have a source (:meth:`_has_source`) get the estimate in the link fields and the
+        flag up."""
+        use = (1.0 - link) * source  # [..., 1]
         flag_up = torch.ones_like(link)
         if self.normalize:  # the normalised value of a raised flag
             flag_up = self.norm_self(torch.ones_like(self_obs))[..., LINK_FLAG:LINK_FLAG + 1]
@@ -206,10 +239,20 @@ class EncodedMLP(nn.Module):
             raise ValueError("link_estimate_loss needs fuse = 'estimate' (a link readout)")
         keep = torch.ones(true_self.shape[-1], dtype=true_self.dtype, device=true_self.device)
         keep[LINK_FIELDS.start:LINK_FLAG + 1] = 0.0  # slot error, leader velocity, flag
+        raw = true_self * keep
+        if self.memory:
+            # A linked row's memory is the truth itself (age 0): shown it, the readout
+            # would learn to copy. Such rows train the neighbour estimate as if jammed
+            # with nothing remembered; the really jammed rows (age > 0) train the blend.
+            fresh = true_self[..., MEMORY_AGE:MEMORY_AGE + 1] == 0.0
+            empty = torch.zeros_like(raw[..., MEMORY_COLUMNS])
+            empty[..., -1] = 1.0
+            raw = torch.cat([raw[..., :OBS_SELF_DIM],
+                             torch.where(fresh, empty, raw[..., MEMORY_COLUMNS])], dim=-1)
         target = (self.norm_self(true_self) if self.normalize else true_self)[..., LINK_FIELDS]
-        blanked, nbr = self._normalized(true_self * keep, nbr, mask)
-        est = self.link_readout(self._encode(blanked, nbr, mask)[1])
-        has = mask.any(dim=-1).to(est.dtype)
+        has = self._has_source(raw, mask).squeeze(-1)
+        blanked, nbr = self._normalized(raw, nbr, mask)
+        est = self._readout(self._encode(blanked, nbr, mask)[1], blanked)
         sq = ((est - target) ** 2).sum(-1)
         return (sq * has).sum() / has.sum().clamp_min(1.0)
 

@@ -25,6 +25,7 @@ from resform.learning.locate import (  # noqa: F401 - re-exported
     shipped_policy_names,
 )
 from resform.learning.networks import Actor
+from resform.simulation import memory as leader_memory
 from resform.simulation.observation import OBS_NBR_DIM, Measurements, PolicyObservation
 from resform.simulation.scenario import Scenario
 
@@ -36,7 +37,7 @@ def load_actor(name_or_dir: str | Path) -> tuple[Actor, dict[str, str]]:
     try:
         actor = Actor(meta["encoder"], int(meta["n_max"]), int(meta.get("hidden", 256)),
                       normalize=meta.get("normalize", "0") == "1",
-                      fuse=meta.get("fuse", "concat"))
+                      fuse=meta.get("fuse", "concat"), memory=meta.get("memory", "0") == "1")
         actor.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("actor.")})
     except (KeyError, RuntimeError, ValueError) as exc:
         raise CheckpointError(f"{path}: weights do not match a resform actor: {exc}") from exc
@@ -92,30 +93,44 @@ class PolicyController:
     :func:`load_policy_controller` passes the size the policy was trained with, as the
     flight runtime feeds it. ``None``: the attention-free encoder's fixed size, else the
     scenario's buffer as it is (the attention encoders take any size).
+
+    An actor with leader memory (``actor.net.memory``) gets o1 with the memory's columns
+    (:mod:`resform.simulation.memory`), which this controller carries per (environment,
+    follower): updated at every call (one simulator step ``dt``), emptied by :meth:`reset`,
+    as the trainer does.
     """
 
     def __init__(self, actor: Actor, name: str = "policy", decision_period: int = 1,
-                 n_max: int | None = None) -> None:
+                 n_max: int | None = None, dt: float | None = None) -> None:
         self.actor = actor
         self.name = name
         self.decision_period = max(1, int(decision_period))
         self.n_max = n_max if n_max is not None else actor_n_max(actor)
-        self._calls = 0
-        self._held: torch.Tensor | None = None
+        self.uses_memory = bool(getattr(actor.net, "memory", False))
+        if self.uses_memory and dt is None:
+            raise ValueError("PolicyController: a policy with leader memory needs the "
+                             "control step dt")
+        self.dt = dt
+        self.reset()
 
     def reset(self) -> None:
         self._calls = 0
-        self._held = None
+        self._held: torch.Tensor | None = None
+        self.memory: leader_memory.LeaderMemory | None = None
 
     @torch.no_grad()
     def __call__(self, meas: Measurements, obs: PolicyObservation) -> torch.Tensor:
         """Shapes: ``obs`` self ``[B, F, 10]``, nbr ``[B, F, M, 6]``, mask ``[B, F, M]``
         (any M) -> action ``[B, F, 4]``."""
+        self_obs = obs.self_obs
+        if self.uses_memory:
+            self.memory = leader_memory.update(self.memory, meas, self.dt)
+            self_obs = leader_memory.with_memory(self_obs, self.memory, meas.offsets)
         if self._held is None or self._calls % self.decision_period == 0:
             nbr, mask = obs.nbr_obs, obs.nbr_mask
             if self.n_max is not None:
                 nbr, mask = fit_neighbour_buffer(nbr, mask, self.n_max)
-            self._held = self.actor(obs.self_obs, nbr, mask)
+            self._held = self.actor(self_obs, nbr, mask)
         self._calls += 1
         return self._held
 
@@ -128,4 +143,4 @@ def load_policy_controller(name: str, scenario: Scenario,
     at every call) and is kept for the callers."""
     actor, meta = load_actor(policy_dir if policy_dir is not None else name)
     return PolicyController(actor, name, int(meta.get("decision_period", "1")),
-                            n_max=int(meta["n_max"]))
+                            n_max=int(meta["n_max"]), dt=scenario.dt)

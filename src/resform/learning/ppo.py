@@ -74,6 +74,7 @@ from resform.learning.runs import (
     write_checkpoint,
     write_final,
 )
+from resform.simulation import memory as leader_memory
 from resform.simulation.core import (
     SimParams,
     StepOutput,
@@ -196,6 +197,7 @@ class Trainer:
     ep_len: torch.Tensor | None = None  # [B] simulator steps of each env's episode so far
     ep_limit: torch.Tensor | None = None  # [B] the step at which each env's episode ends
     last_episode: dict | None = None
+    memory: leader_memory.LeaderMemory | None = None  # cfg.memory: [B, F] leader memory
 
     @property
     def n_followers(self) -> int:
@@ -241,6 +243,33 @@ class Trainer:
             dp = cfg.decision_period
             decisions = torch.randint(1, -(-T // dp) + 1, (B,), generator=self.sim_gen)
             self.ep_limit = torch.clamp(decisions * dp, max=T)
+        self.memory = None
+        self._remember()
+
+    def _remember(self, fresh: torch.Tensor | None = None) -> None:
+        """With ``cfg.memory``: take this step's measurements into the leader memory, once
+        per simulator step (the dead-reckoning integrates over ``dt``). ``fresh`` ``[B]``:
+        only those (re-spawned) environments start a new memory from their first
+        measurements; the others keep theirs untouched."""
+        if not self.cfg.memory:
+            return
+        dt = self.params.scenario.dt
+        if fresh is None:
+            self.memory = leader_memory.update(self.memory, self.out.meas, dt)
+            return
+        assert self.memory is not None
+        new = leader_memory.update(None, self.out.meas, dt)
+        self.memory = leader_memory.select_rows(fresh, new, self.memory)
+
+    def _obs(self) -> PolicyObservation:
+        """The policy's observation now: the simulator's, with the leader memory's columns
+        appended to o1 when ``cfg.memory`` (``[B, F, 17]``)."""
+        obs = self.out.obs
+        if not self.cfg.memory:
+            return obs
+        offsets = self.params.offsets_all[1:]
+        return obs._replace(self_obs=leader_memory.with_memory(obs.self_obs, self.memory,
+                                                               offsets))
 
     def _end_episodes(self, done: torch.Tensor) -> None:
         """Log the finished episodes of the envs ``done`` ``[B]`` and re-spawn those envs."""
@@ -251,6 +280,7 @@ class Trainer:
             "episode_attacked_fraction": float((self.ep_attacked[done] / n).mean()),
         }
         self.out = reset_where(self.params, self.out, done, self.sim_gen)
+        self._remember(fresh=done)
         for acc in (self.ep_return, self.ep_error, self.ep_attacked):
             acc[done] = 0.0
         self.ep_len[done] = 0
@@ -272,7 +302,7 @@ class Trainer:
         n = B * F
         M = self.params.scenario.n_max
         buf = {
-            "self_obs": torch.zeros(H, n, self.out.obs.self_obs.shape[-1]),
+            "self_obs": torch.zeros(H, n, self._obs().self_obs.shape[-1]),
             "nbr_obs": torch.zeros(H, n, M, self.out.obs.nbr_obs.shape[-1]),
             "nbr_mask": torch.zeros(H, n, M, dtype=torch.bool),
             "action": torch.zeros(H, n, 4),
@@ -290,10 +320,10 @@ class Trainer:
         log_std = self.exploration_log_std()
         std = log_std.exp()
         with torch.inference_mode():
-            value = self._values(self.out.obs)
+            value = self._values(self._obs())
         dp = cfg.decision_period
         for t in range(H):
-            obs = self.out.obs
+            obs = self._obs()
             with torch.inference_mode():
                 mean = self.actor(obs.self_obs, obs.nbr_obs, obs.nbr_mask)
             eps = torch.randn(mean.shape, generator=self.sample_gen)
@@ -306,7 +336,11 @@ class Trainer:
             buf["value"][t] = value.reshape(n)
             if cfg.aux_coef > 0:
                 truth = link_truth(self.params, self.out.state, self.out.meas)
-                buf["aux_self"][t] = truth.self_obs.reshape(n, -1)
+                aux_self = truth.self_obs
+                if cfg.memory:  # the memory as observed (its age tells jammed rows apart)
+                    aux_self = torch.cat([aux_self, obs.self_obs[..., truth.self_obs.shape[-1]:]],
+                                         dim=-1)
+                buf["aux_self"][t] = aux_self.reshape(n, -1)
                 buf["aux_nbr"][t] = truth.nbr_obs.reshape(n, M, -1)
                 buf["aux_mask"][t] = truth.nbr_mask.reshape(n, M)
             # The action is held for decision_period simulator steps (ML-Agents'
@@ -314,6 +348,7 @@ class Trainer:
             r_sum = torch.zeros(B, F)
             for _ in range(dp):
                 self.out = self.step_fn(self.params, self.out.state, action)
+                self._remember()
                 r = self.out.reward
                 err = self.out.metrics["formation_error"]
                 r_sum += r
@@ -327,13 +362,13 @@ class Trainer:
                     break
             buf["reward"][t] = r_sum.reshape(n)
             with torch.inference_mode():  # V of the observation after decision t
-                next_value = self._values(self.out.obs)
+                next_value = self._values(self._obs())
             buf["next_value"][t] = next_value.reshape(n)
             if bool(done.any()):
                 buf["cut"][t] = done.repeat_interleave(F)
                 self._end_episodes(done)
                 with torch.inference_mode():  # the re-spawned envs' first values
-                    obs = self.out.obs
+                    obs = self._obs()
                     next_value = next_value.clone()
                     next_value[done] = self.critic(obs.self_obs[done], obs.nbr_obs[done],
                                                    obs.nbr_mask[done])
@@ -408,7 +443,7 @@ class Trainer:
     def policy_meta(self) -> dict[str, str]:
         return {"algo": "ppo", "encoder": self.cfg.encoder,
                 "n_max": str(self.params.scenario.n_max), "hidden": str(self.cfg.hidden),
-                "fuse": self.cfg.fuse,
+                "fuse": self.cfg.fuse, "memory": str(int(self.cfg.memory)),
                 "decision_period": str(self.cfg.decision_period),
                 "normalize": str(int(self.cfg.normalize)),
                 "v_max": str(self.params.scenario.dynamics.v_max),
@@ -424,6 +459,8 @@ class Trainer:
         t.update(rollout_state_tensors(self.out, self.ep_return, self.ep_error,
                                        self.ep_attacked))
         t["ep.len"], t["ep.limit"] = self.ep_len, self.ep_limit
+        if self.memory is not None:
+            t.update({f"memory.{k}": v for k, v in self.memory._asdict().items()})
         info = {"update": self.update, "optimizer": opt_info, "last_episode": self.last_episode}
         return t, info
 
@@ -447,6 +484,13 @@ class Trainer:
                          torch.full((B,), T, dtype=torch.long))
         self.update = int(info["update"])
         self.last_episode = info.get("last_episode")
+        if self.cfg.memory:
+            missing = [k for k in leader_memory.LeaderMemory._fields if f"memory.{k}" not in resume]
+            if missing:
+                raise ValueError(f"resume file: missing leader-memory fields {missing} "
+                                 "(a run saved without memory = true)")
+            self.memory = leader_memory.LeaderMemory(
+                **{k: resume[f"memory.{k}"].clone() for k in leader_memory.LeaderMemory._fields})
 
 
 def build_trainer(cfg: PPOConfig) -> Trainer:
@@ -462,8 +506,9 @@ def build_trainer(cfg: PPOConfig) -> Trainer:
                           "no minibatch would be drawn")
     torch.manual_seed(cfg.seed)
     actor = Actor(cfg.encoder, scen.n_max, cfg.hidden, cfg.init_log_std, cfg.normalize,
-                  fuse=cfg.fuse)
-    critic = Critic(cfg.encoder, scen.n_max, cfg.hidden, cfg.normalize, fuse=cfg.fuse)
+                  fuse=cfg.fuse, memory=cfg.memory)
+    critic = Critic(cfg.encoder, scen.n_max, cfg.hidden, cfg.normalize, fuse=cfg.fuse,
+                    memory=cfg.memory)
     opt = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()), lr=cfg.lr)
     return Trainer(cfg, params, actor, critic, opt,
                    torch.Generator().manual_seed(cfg.seed),

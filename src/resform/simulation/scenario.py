@@ -44,7 +44,7 @@ QUADROTOR_PRESETS = ("tello", "crazyflie")
 #: Largest measurement or command delay, in steps (a ring buffer of this many states).
 MAX_DELAY_STEPS = 100
 #: Built-in training scenarios (docs/scenarios.md).
-TRAINING_SCENARIOS = ("train", "train-tilt", "train-tilt30")
+TRAINING_SCENARIOS = ("train", "train-tilt", "train-tilt30", "train-blackout")
 #: The validation set (scripts/make_validation_set.py): what selection is scored on, never
 #: the seven missions (docs/scenarios.md, "Validation scenarios").
 VALIDATION_SCENARIOS = tuple(f"val-{k:02d}" for k in range(12))

@@ -1,0 +1,139 @@
+"""Leader-motion memory: the last leader-link sample, dead-reckoned through a jamming.
+
+A follower that loses the leader link keeps what the link last told it (its position
+relative to the leader, the leader's velocity and turn rate) and carries it forward with
+a constant-turn-rate (CTR) model of the leader and its own measured velocity, so that it
+extrapolates the leader's motion instead of forgetting it. One implementation serves the
+learning-free ``pred-displacement`` controller (:mod:`resform.control.classical`), the
+learned policies' memory columns (``PPOConfig.memory``), and the flight runtime (NumPy,
+no torch), like :mod:`resform.simulation.observation`, through the array API.
+
+The model, per control step ``dt`` while jammed (the turn rate is fixed at the sample)::
+
+    omega = v_1 x a_1 / |v_1|^2          (zero for a leader slower than 0.1 m/s)
+    v_1  <- Rodrigues(omega dt) v_1      (speed kept, heading turned)
+    a_1   = omega x v_1                  (the centripetal acceleration of that turn)
+    r    <- r + (v_i - v_1) dt           (trapezoid over the step; r = p_i - p_1)
+
+The follower's own velocity ``v_i`` is its own sensing, which the jammer does not cut.
+With the link up, the memory is the sample itself (age 0). A follower that has had no
+sample yet knows nothing (``known`` False).
+
+Shapes (B environments, F followers): ``rel``, ``vel``, ``omega``, ``ego_vel``
+``[B, F, 3]``; ``age`` ``[B, F]`` (s since the last sample); ``known`` ``[B, F]`` bool.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+from array_api_compat import array_namespace, device
+
+from resform.simulation.observation import Measurements
+
+Array = Any
+
+#: Columns the memory adds to o1 (``docs/observation.md``): remembered slot error (3),
+#: remembered leader velocity (3), age feature (1).
+MEMORY_DIM = 7
+#: The age feature is ``age / (age + AGE_SCALE)``: 0 for a fresh sample, 0.5 at
+#: ``AGE_SCALE`` seconds, below 1 at any age; exactly 1 means "no sample yet".
+AGE_SCALE = 5.0
+#: Below this leader speed (m/s) the turn rate is taken as zero.
+MIN_TURN_SPEED = 0.1
+
+
+class LeaderMemory(NamedTuple):
+    """What each follower remembers of the leader; shapes in the module docstring."""
+
+    rel: Array
+    vel: Array
+    omega: Array
+    ego_vel: Array
+    age: Array
+    known: Array
+
+
+def _cross(a: Array, b: Array) -> Array:
+    xp = array_namespace(a)
+    a0, a1, a2 = a[..., 0:1], a[..., 1:2], a[..., 2:3]
+    b0, b1, b2 = b[..., 0:1], b[..., 1:2], b[..., 2:3]
+    return xp.concat([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+def turn_rate(vel: Array, acc: Array) -> Array:
+    """``omega = v x a / |v|^2`` ``[..., 3]`` (rad/s), zero where ``|v| < 0.1`` m/s."""
+    xp = array_namespace(vel)
+    v2 = xp.sum(vel * vel, axis=-1, keepdims=True)
+    floor = MIN_TURN_SPEED ** 2
+    return xp.where(v2 > floor, _cross(vel, acc) / xp.clip(v2, min=floor), xp.zeros_like(vel))
+
+
+def centripetal(mem: LeaderMemory) -> Array:
+    """The remembered leader acceleration ``omega x v_1`` ``[B, F, 3]``."""
+    return _cross(mem.omega, mem.vel)
+
+
+def empty(meas: Measurements) -> LeaderMemory:
+    """A memory with nothing in it, shaped like ``meas`` (every follower ``known`` False)."""
+    xp = array_namespace(meas.ego_vel)
+    z = xp.zeros_like(meas.ego_vel)
+    return LeaderMemory(z, z, z, z, xp.zeros(meas.link_up.shape, dtype=meas.ego_vel.dtype,
+                                             device=device(meas.ego_vel)),
+                        xp.zeros_like(meas.link_up))
+
+
+def _propagate(mem: LeaderMemory, ego_vel: Array, dt: float) -> tuple[Array, Array]:
+    xp = array_namespace(ego_vel)
+    w = mem.omega
+    rate = xp.linalg.vector_norm(w, axis=-1, keepdims=True)
+    k = w / xp.clip(rate, min=1e-9)
+    th = rate * dt
+    v = mem.vel  # omega is normal to v, so Rodrigues loses its k (k . v) term
+    v_new = v * xp.cos(th) + _cross(k, v) * xp.sin(th)
+    rel = mem.rel + 0.5 * ((ego_vel + mem.ego_vel) - (v + v_new)) * dt
+    return rel, v_new
+
+
+def update(mem: LeaderMemory | None, meas: Measurements, dt: float) -> LeaderMemory:
+    """The memory one step ``dt`` later, given this step's measurements: the link sample
+    where the link is up, the carried one where it is down. ``mem = None``: from empty."""
+    xp = array_namespace(meas.ego_vel)
+    if mem is None or mem.rel.shape != meas.leader_rel.shape:
+        mem = empty(meas)
+    link = meas.link_up[..., None]
+    rel, vel = _propagate(mem, meas.ego_vel, dt)
+    omega = turn_rate(meas.leader_vel, meas.leader_acc)
+    return LeaderMemory(
+        rel=xp.where(link, meas.leader_rel, rel),
+        vel=xp.where(link, meas.leader_vel, vel),
+        omega=xp.where(link, omega, mem.omega),
+        ego_vel=meas.ego_vel,
+        age=xp.where(meas.link_up, xp.zeros_like(mem.age), mem.age + dt),
+        known=mem.known | meas.link_up,
+    )
+
+
+def select_rows(where: Array, a: LeaderMemory, b: LeaderMemory) -> LeaderMemory:
+    """Per environment, ``a`` where ``where`` ``[B]`` is True, else ``b`` (a trainer's
+    re-spawned environments take a fresh memory, the others keep theirs)."""
+    xp = array_namespace(a.rel)
+    return LeaderMemory(*(xp.where(xp.reshape(where, (-1,) + (1,) * (x.ndim - 1)), x, y)
+                          for x, y in zip(a, b, strict=True)))
+
+
+def columns(mem: LeaderMemory, offsets: Array) -> Array:
+    """The memory columns of o1 ``[B, F, 7]``: remembered slot error ``r - p*_1i``,
+    remembered leader velocity, and the age feature ``age / (age + 5 s)``; zeros and age
+    feature 1 for a follower with no sample yet. With the link up they equal the link
+    fields (o1[3:9]) and age 0."""
+    xp = array_namespace(mem.rel)
+    k3 = xp.astype(mem.known[..., None], mem.rel.dtype)
+    age = xp.where(mem.known, mem.age / (mem.age + AGE_SCALE), xp.ones_like(mem.age))
+    return xp.concat([(mem.rel - offsets) * k3, mem.vel * k3, age[..., None]], axis=-1)
+
+
+def with_memory(self_obs: Array, mem: LeaderMemory, offsets: Array) -> Array:
+    """o1 ``[B, F, 10]`` with the memory columns appended: ``[B, F, 17]``."""
+    xp = array_namespace(self_obs)
+    return xp.concat([self_obs, columns(mem, offsets)], axis=-1)
