@@ -7,7 +7,8 @@ The protocol, all of it here:
    and SAC with the flatten encoder, all on ``train-tilt30`` with the same agent-step budget
    (``--steps``, default 3 M) and the same rollout layout (``LAYOUT``); issue 14's pair
    ``gat-memory`` (the leader memory, ``PPOConfig.memory``) and ``gat-estimate-blackout``
-   (the same without it) train on ``train-blackout`` instead. Beside them, rows
+   (the same without it) train on ``train-blackout`` instead, and ``gat-residual`` is
+   ``gat-estimate`` with the residual actor (``PPOConfig.residual``). Beside them, rows
    that use no reinforcement learning: ``est-<encoder>`` (the displacement law on a link
    estimator fitted by regression, ``resform.learning.estimator``, one fit per seed, its
    one recipe untuned) and the learning-free ``nbr-displacement`` and
@@ -83,6 +84,10 @@ VARIANTS: dict[str, dict[str, Any]] = {
                               "aux_coef": 1.0, "scenario": "train-blackout"},
     "gat-memory": {"algo": "ppo", "encoder": "gat", "fuse": "estimate", "aux_coef": 1.0,
                    "memory": True, "scenario": "train-blackout"},
+    # issue 14: the displacement law plus a correction of at most 0.3 v_max (chosen once,
+    # before any run), on gat-estimate's pool; it differs from gat-estimate in that only
+    "gat-residual": {"algo": "ppo", "encoder": "gat", "fuse": "estimate", "aux_coef": 1.0,
+                     "residual": 0.3},
 }
 #: The displacement law on a link estimator fitted by regression, one per encoder.
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",

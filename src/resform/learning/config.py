@@ -129,6 +129,12 @@ class PPOConfig(_Config):
                       "dead-reckoning of the last leader-link sample and its age (7 columns, "
                       "resform.simulation.memory), so a follower jammed with no neighbour "
                       "still has an estimate of the leader")
+    residual: float = _f(0.0, "residual actor (ours, issue 14): the action is the "
+                         "displacement law's command on o1 (on o1* with fuse = estimate: "
+                         "the link readout's estimate where jammed) plus a learned "
+                         "correction bounded by this many units of the normalised action "
+                         "(1 = v_max); 0: the network's action alone (the paper's)",
+                         ge=0.0, le=2.0)
     log_every: int = _f(1, "write a CSV row every this many updates", ge=1)
 
     @model_validator(mode="after")

@@ -22,6 +22,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from resform.control.classical import KP, KV
 from resform.learning.encoders import make_encoder
 from resform.simulation.core import ACTION_DIM
 from resform.simulation.memory import MEMORY_DIM
@@ -179,16 +180,29 @@ class EncodedMLP(nn.Module):
             self.norm_self.update(self_obs)
             self.norm_nbr.update(nbr, mask)
 
-    def forward(self, self_obs: torch.Tensor, nbr: torch.Tensor,
-                mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, self_obs: torch.Tensor, nbr: torch.Tensor, mask: torch.Tensor,
+                with_link: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """The trunk's output ``[..., out_dim]``; with ``with_link`` also the link fields
+        (slot error, leader velocity) ``[..., 6]`` in raw units that the trunk acts on: the
+        observed ones, or with ``estimate`` the readout's estimate on the rows it fills."""
+        raw = self_obs
         link = self_obs[..., LINK_FLAG:LINK_FLAG + 1]  # raw 1 / 0, before normalisation
         source = self._has_source(self_obs, mask)
         self_obs, nbr = self._normalized(self_obs, nbr, mask)
         enc, feat = self._encode(self_obs, nbr, mask)
+        fields = raw[..., LINK_FIELDS]
         if self.link_readout is not None:
             est = self._readout(feat, self_obs)
-            return self.trunk(self._estimated_self_obs(self_obs, est, link, source))
-        return self.trunk(torch.cat([self_obs, enc], dim=-1))
+            out = self.trunk(self._estimated_self_obs(self_obs, est, link, source))
+            if with_link:
+                if self.normalize:  # back to raw units (the estimate itself is not clipped)
+                    est = (est * torch.sqrt(self.norm_self.var[LINK_FIELDS] + 1e-6)
+                           + self.norm_self.mean[LINK_FIELDS])
+                use = (1.0 - link) * source
+                fields = (1.0 - use) * fields + use * est
+        else:
+            out = self.trunk(torch.cat([self_obs, enc], dim=-1))
+        return (out, fields) if with_link else out
 
     def _has_source(self, raw_self: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """``[..., 1]`` 1.0 where the estimate has something to go on: a neighbour, or (with
@@ -257,23 +271,56 @@ class EncodedMLP(nn.Module):
         return (sq * has).sum() / has.sum().clamp_min(1.0)
 
 
+def displacement_action(ego_vel: torch.Tensor, link: torch.Tensor,
+                        law: torch.Tensor) -> torch.Tensor:
+    """The displacement law (eq. controller3, without the leader-acceleration feed-forward,
+    which o1 does not carry) as a normalised action, exactly as
+    :class:`resform.control.classical.AccelerationController` commands it:
+    ``v_cmd = v_i + tau (-k_v (v_i - v_1) - k_p e_i)``, ``a = [clip(v_cmd / v_max), 0]``.
+
+    Shapes: ego_vel ``[..., 3]``, link ``[..., 6]`` (slot error e_i, leader velocity v_1),
+    law ``[4]`` (tau, v_max, k_p, k_v) -> ``[..., 4]``.
+    """
+    tau, v_max, kp, kv = law.unbind()
+    err, v1 = link[..., 0:3], link[..., 3:6]
+    v_cmd = ego_vel + tau * (-kv * (ego_vel - v1) - kp * err)
+    return torch.cat([(v_cmd / v_max).clamp(-1.0, 1.0), torch.zeros_like(ego_vel[..., :1])],
+                     dim=-1)
+
+
 class Actor(nn.Module):
     """Gaussian policy with tanh-bounded mean and state-independent log-std (the std PPO
     explores with is ``resform.learning.ppo.capped_log_std`` of it when the config sets
-    ``std_final``)."""
+    ``std_final``).
+
+    ``residual > 0`` (ours, ``PPOConfig.residual``): the mean is
+    ``clip(displacement_action(o1*) + residual * tanh(net), +-1)``, the classical law on
+    the link fields the trunk acts on (with ``fuse = "estimate"``, the readout's estimate
+    on a jammed row) plus a bounded learned correction. ``tau`` and ``v_max`` are the
+    training scenario's (saved with the weights as the ``law`` buffer); the gains are
+    :mod:`resform.control.classical`'s.
+    """
 
     def __init__(self, encoder: str, n_max: int, hidden: int = 256,
                  init_log_std: float = math.log(1.0 / 3.0), normalize: bool = False,
+                 residual: float = 0.0, tau: float = 0.1, v_max: float = 3.0,
                  **net_options: Any) -> None:
-        """``net_options``: the :class:`EncodedMLP` options (``fuse``)."""
+        """``net_options``: the :class:`EncodedMLP` options (``fuse``, ``memory``)."""
         super().__init__()
         self.net = EncodedMLP(encoder, n_max, ACTION_DIM, hidden, normalize, **net_options)
         self.log_std = nn.Parameter(torch.full((ACTION_DIM,), float(init_log_std)))
+        self.residual = float(residual)
+        if self.residual > 0:
+            self.register_buffer("law", torch.tensor([tau, v_max, KP, KV]))
 
     def forward(self, self_obs: torch.Tensor, nbr: torch.Tensor,
                 mask: torch.Tensor) -> torch.Tensor:
         """The deterministic (mean) action ``[..., 4]`` in [-1, 1]."""
-        return torch.tanh(self.net(self_obs, nbr, mask))
+        if self.residual <= 0:
+            return torch.tanh(self.net(self_obs, nbr, mask))
+        out, link = self.net(self_obs, nbr, mask, with_link=True)
+        base = displacement_action(self_obs[..., 0:3], link, self.law)
+        return (base + self.residual * torch.tanh(out)).clamp(-1.0, 1.0)
 
 
 class Critic(nn.Module):

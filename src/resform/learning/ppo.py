@@ -82,6 +82,7 @@ from resform.simulation.core import (
     make_step_fn,
     reset,
     reset_where,
+    velocity_time_constant,
 )
 from resform.simulation.observation import PolicyObservation
 from resform.simulation.scenario import load_scenario
@@ -444,6 +445,7 @@ class Trainer:
         return {"algo": "ppo", "encoder": self.cfg.encoder,
                 "n_max": str(self.params.scenario.n_max), "hidden": str(self.cfg.hidden),
                 "fuse": self.cfg.fuse, "memory": str(int(self.cfg.memory)),
+                "residual": str(self.cfg.residual),
                 "decision_period": str(self.cfg.decision_period),
                 "normalize": str(int(self.cfg.normalize)),
                 "v_max": str(self.params.scenario.dynamics.v_max),
@@ -506,7 +508,8 @@ def build_trainer(cfg: PPOConfig) -> Trainer:
                           "no minibatch would be drawn")
     torch.manual_seed(cfg.seed)
     actor = Actor(cfg.encoder, scen.n_max, cfg.hidden, cfg.init_log_std, cfg.normalize,
-                  fuse=cfg.fuse, memory=cfg.memory)
+                  residual=cfg.residual, tau=velocity_time_constant(scen),
+                  v_max=scen.dynamics.v_max, fuse=cfg.fuse, memory=cfg.memory)
     critic = Critic(cfg.encoder, scen.n_max, cfg.hidden, cfg.normalize, fuse=cfg.fuse,
                     memory=cfg.memory)
     opt = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()), lr=cfg.lr)

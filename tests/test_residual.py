@@ -1,0 +1,108 @@
+"""The residual actor (issue 14, ``PPOConfig.residual``): the displacement law's command plus
+a bounded learned correction, on the link fields or the link readout's estimate."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from resform.control.classical import DisplacementController
+from resform.learning.networks import Actor, displacement_action
+from resform.simulation.core import SimParams, reset
+from resform.simulation.observation import policy_observation
+from resform.simulation.scenario import load_scenario
+
+
+def _zero_correction(actor: Actor) -> None:
+    last = actor.net.trunk[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.zero_()
+
+
+def test_with_no_correction_a_linked_follower_commands_the_displacement_law():
+    """Known answer: the trunk's output zeroed, a linked follower's action is exactly the
+    classical displacement controller's on the same measurements (whose leader
+    acceleration, which o1 does not carry, is set to zero)."""
+    scen = load_scenario("circle-no-attack")
+    params = SimParams.from_scenario(scen)
+    out = reset(params, 4, torch.Generator().manual_seed(0))
+    meas = out.meas._replace(leader_acc=torch.zeros_like(out.meas.leader_acc))
+    obs = policy_observation(meas, dual_mode=True)
+    assert bool(meas.link_up.all())
+    actor = Actor("gat", scen.n_max, 32, normalize=True, residual=0.3,
+                  tau=scen.dynamics.tau, v_max=scen.dynamics.v_max)
+    _zero_correction(actor)
+    with torch.no_grad():
+        got = actor(obs.self_obs, obs.nbr_obs, obs.nbr_mask)
+    torch.testing.assert_close(got, DisplacementController(scen)(meas))
+
+
+def test_the_correction_is_bounded_and_the_action_stays_in_range():
+    torch.manual_seed(0)
+    actor = Actor("flatten", 3, 16, residual=0.25)
+    with torch.no_grad():
+        actor.net.trunk[-1].bias.fill_(100.0)  # saturate the correction
+        x = torch.randn(64, 10) * 3
+        nbr, mask = torch.randn(64, 3, 6), torch.rand(64, 3) > 0.5
+        base = displacement_action(x[:, 0:3], x[:, 3:9], actor.law)
+        got = actor(x, nbr, mask)
+    torch.testing.assert_close(got, (base + 0.25).clamp(-1.0, 1.0))
+    assert float(got.abs().max()) <= 1.0
+
+
+def test_a_jammed_follower_acts_on_the_estimate_in_raw_units():
+    """With ``estimate`` and the normaliser on, the law reads the readout's estimate turned
+    back into metres and m/s on a jammed row with a neighbour, the observed fields on a
+    linked row, and the blanked fields on a jammed row with no neighbour."""
+    torch.manual_seed(1)
+    actor = Actor("gat", 2, 16, normalize=True, fuse="estimate", residual=0.3)
+    norm = actor.net.norm_self
+    with torch.no_grad():
+        norm.mean.copy_(torch.linspace(-1.0, 1.0, 10))
+        norm.var.copy_(torch.linspace(0.5, 4.0, 10))
+        readout = actor.net.link_readout
+        readout.weight.zero_()
+        readout.bias.copy_(torch.arange(6, dtype=torch.float32) / 10)
+    x = torch.randn(3, 10)
+    x[0, 9], x[1, 9], x[2, 9] = 1.0, 0.0, 0.0
+    x[1:, 3:9] = 0.0
+    nbr = torch.randn(3, 2, 6)
+    mask = torch.tensor([[False, False], [True, False], [False, False]])
+    with torch.no_grad():
+        _, fields = actor.net(x, nbr, mask, with_link=True)
+    expected = readout.bias * torch.sqrt(norm.var[3:9] + 1e-6) + norm.mean[3:9]
+    torch.testing.assert_close(fields[0], x[0, 3:9])
+    torch.testing.assert_close(fields[1], expected)
+    torch.testing.assert_close(fields[2], torch.zeros(6))
+
+
+def test_a_residual_policy_trains_saves_loads_and_exports(tmp_path):
+    """Through the whole pipeline: the law's constants travel with the weights (``law``
+    buffer), ``load_actor`` rebuilds the residual actor from the metadata, and the ONNX
+    export matches torch."""
+    pytest.importorskip("onnxruntime")
+    from resform.deployment.export import export_onnx
+    from resform.deployment.policy import OnnxPolicy
+    from resform.learning.config import PPOConfig
+    from resform.learning.policies import load_actor
+    from resform.learning.ppo import train_ppo
+
+    cfg = PPOConfig(scenario="circle", encoder="gat", fuse="estimate", aux_coef=1.0,
+                    residual=0.3, total_steps=96, n_envs=2, horizon=8, sim="eager",
+                    batch_size=32, epochs=1, hidden=16, seed=0)
+    run = tmp_path / "run"
+    train_ppo(cfg, run, progress=False)
+    actor, meta = load_actor(run)
+    assert meta["residual"] == "0.3" and actor.residual == 0.3
+    scen = load_scenario("circle")
+    torch.testing.assert_close(actor.law, torch.tensor([scen.dynamics.tau,
+                                                         scen.dynamics.v_max, 6.0, 0.5]))
+    pol = OnnxPolicy(export_onnx(run, tmp_path / "p.onnx"))
+    x = torch.randn(5, 10)
+    x[:, 9] = (x[:, 9] > 0).float()
+    nbr, mask = torch.randn(5, pol.n_max, 6), torch.rand(5, pol.n_max) > 0.5
+    with torch.no_grad():
+        ref = actor(x, nbr, mask).numpy()
+    np.testing.assert_allclose(pol(x.numpy(), nbr.numpy(), mask.numpy()), ref, atol=1e-5)
