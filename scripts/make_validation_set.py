@@ -33,8 +33,9 @@ def _r(x: float, nd: int = 2) -> float:
     return round(x, nd)
 
 
-def _trajectory(rng: random.Random, kind: str) -> str:
-    speed = rng.uniform(0.8, 2.5)  # m/s, roughly
+def _trajectory(rng: random.Random, kind: str, speeds: tuple[float, float] = (0.8, 2.5)
+                ) -> str:
+    speed = rng.uniform(*speeds)  # m/s, roughly
     if kind == "circle":
         radius = rng.uniform(1.2, 3.0)
         if abs(radius - 2.0) < 0.1:  # never the missions' circle

@@ -54,7 +54,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -63,6 +63,7 @@ from tqdm import tqdm
 from resform.learning.checkpoint import flatten_optimizer, restore_optimizer
 from resform.learning.config import ConfigError, PPOConfig
 from resform.learning.networks import LINK_FLAG, Actor, Critic
+from resform.learning.policies import fit_neighbour_buffer
 from resform.learning.runs import (
     NO_EPISODE_YET,
     RunLog,
@@ -85,7 +86,7 @@ from resform.simulation.core import (
     velocity_time_constant,
 )
 from resform.simulation.observation import PolicyObservation
-from resform.simulation.scenario import load_scenario
+from resform.simulation.scenario import Scenario, load_training_pool
 
 # ----------------------------------------------------------------------------- pure parts
 
@@ -178,9 +179,48 @@ def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
 # ----------------------------------------------------------------------------- training
 
 
+#: A training pool's ``n_envs`` is the count for a swarm of this many followers (the
+#: paper's): a member with F followers runs ``round(n_envs x 6 / F)`` environments, so that
+#: every update holds about ``n_envs x 6 x horizon`` agent-steps, whatever the swarm.
+POOL_REFERENCE_FOLLOWERS = 6
+#: The fields of :class:`Trainer` that belong to the active member of a training pool.
+MEMBER_FIELDS = ("params", "step_fn", "n_envs", "out", "ep_return", "ep_error",
+                 "ep_attacked", "ep_len", "ep_limit", "memory")
+
+
+@dataclass
+class PoolMember:
+    """One scenario of a training pool and its environments' rollout state: while it is
+    the active member these live in the :class:`Trainer` fields of the same names."""
+
+    params: SimParams
+    step_fn: Callable
+    n_envs: int
+    out: StepOutput | None = None
+    ep_return: torch.Tensor | None = None
+    ep_error: torch.Tensor | None = None
+    ep_attacked: torch.Tensor | None = None
+    ep_len: torch.Tensor | None = None
+    ep_limit: torch.Tensor | None = None
+    memory: leader_memory.LeaderMemory | None = None
+
+
+def pool_envs(n_envs: int, scen: Scenario) -> int:
+    """Environments of a pool member (``POOL_REFERENCE_FOLLOWERS``)."""
+    return max(1, round(n_envs * POOL_REFERENCE_FOLLOWERS / scen.n_followers))
+
+
 @dataclass
 class Trainer:
-    """All mutable training state; :meth:`state_tensors` / :meth:`load_state` round-trip it."""
+    """All mutable training state; :meth:`state_tensors` / :meth:`load_state` round-trip it.
+
+    A *training pool* (``cfg.scenario`` naming several scenarios,
+    :func:`resform.simulation.scenario.load_training_pool`) trains on its members in turn,
+    one per update (update ``u`` collects on member ``u mod len(pool)``); each member keeps
+    its own environments and rollout state (:class:`PoolMember`) between its turns, and its
+    neighbour buffers are fitted to the pool's largest ``n_max``. With one scenario,
+    ``pool`` is empty and everything is as it always was.
+    """
 
     cfg: PPOConfig
     params: SimParams
@@ -199,6 +239,10 @@ class Trainer:
     ep_limit: torch.Tensor | None = None  # [B] the step at which each env's episode ends
     last_episode: dict | None = None
     memory: leader_memory.LeaderMemory | None = None  # cfg.memory: [B, F] leader memory
+    n_envs: int = 0  # environments (of the active member): cfg.n_envs without a pool
+    n_max: int = 0  # the neighbour buffer the networks take (the pool's largest)
+    pool: list[PoolMember] = field(default_factory=list)  # empty: one scenario
+    member: int = 0  # the active member of the pool
 
     @property
     def n_followers(self) -> int:
@@ -206,15 +250,50 @@ class Trainer:
 
     @property
     def update_size(self) -> int:
-        return self.cfg.n_envs * self.n_followers * self.cfg.horizon
+        """Agent-steps of the next update (the active member's)."""
+        return self.n_envs * self.n_followers * self.cfg.horizon
+
+    def _sizes(self) -> list[int]:
+        if not self.pool:
+            return [self.update_size]
+        return [m.n_envs * m.params.scenario.n_followers * self.cfg.horizon for m in self.pool]
+
+    def steps_after(self, updates: int) -> int:
+        """Agent-steps done after ``updates`` updates."""
+        sizes = self._sizes()
+        full, part = divmod(updates, len(sizes))
+        return full * sum(sizes) + sum(sizes[:part])
 
     @property
     def n_updates(self) -> int:
-        return math.ceil(self.cfg.total_steps / self.update_size)
+        sizes = self._sizes()
+        full = max(0, self.cfg.total_steps // sum(sizes) - 1)
+        u = full * len(sizes)
+        while self.steps_after(u) < self.cfg.total_steps:
+            u += 1
+        return u
 
     @property
     def steps_done(self) -> int:
-        return self.update * self.update_size
+        return self.steps_after(self.update)
+
+    def _store_member(self) -> None:
+        for f in MEMBER_FIELDS:
+            setattr(self.pool[self.member], f, getattr(self, f))
+
+    def _load_member(self, k: int) -> None:
+        for f in MEMBER_FIELDS:
+            setattr(self, f, getattr(self.pool[k], f))
+        self.member = k
+
+    def _activate(self, k: int) -> None:
+        """Make pool member ``k`` the active one (its state into the trainer's fields)."""
+        if self.pool and k != self.member:
+            self._store_member()
+            self._load_member(k)
+
+    def _fit(self, nbr: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return fit_neighbour_buffer(nbr, mask, self.n_max)
 
     def exploration_log_std(self) -> torch.Tensor:
         """The policy's log-std now: the learned one under the ``std_final`` cap. Constant
@@ -232,8 +311,8 @@ class Trainer:
         environments are spread over the episode's phases instead of all at the same step:
         a rollout of ``horizon`` decisions then holds every phase, not one slice of it."""
         cfg = self.cfg
-        self.out = reset(self.params, cfg.n_envs, self.sim_gen)
-        B, F = cfg.n_envs, self.n_followers
+        self.out = reset(self.params, self.n_envs, self.sim_gen)
+        B, F = self.n_envs, self.n_followers
         self.ep_return = torch.zeros(B, F)
         self.ep_error = torch.zeros(B, F)
         self.ep_attacked = torch.zeros(B, F)
@@ -266,6 +345,8 @@ class Trainer:
         """The policy's observation now: the simulator's, with the leader memory's columns
         appended to o1 when ``cfg.memory`` (``[B, F, 17]``)."""
         obs = self.out.obs
+        nbr, mask = self._fit(obs.nbr_obs, obs.nbr_mask)
+        obs = obs._replace(nbr_obs=nbr, nbr_mask=mask)
         if not self.cfg.memory:
             return obs
         offsets = self.params.offsets_all[1:]
@@ -297,11 +378,13 @@ class Trainer:
         The networks run under ``torch.inference_mode`` (no autograd bookkeeping); the
         simulator steps through ``self.step_fn`` (the compiled step by default)."""
         cfg = self.cfg
+        if self.pool:
+            self._activate(self.update % len(self.pool))
         if self.out is None:
             self._reset_envs()
-        H, B, F = cfg.horizon, cfg.n_envs, self.n_followers
+        H, B, F = cfg.horizon, self.n_envs, self.n_followers
         n = B * F
-        M = self.params.scenario.n_max
+        M = self.n_max
         buf = {
             "self_obs": torch.zeros(H, n, self._obs().self_obs.shape[-1]),
             "nbr_obs": torch.zeros(H, n, M, self.out.obs.nbr_obs.shape[-1]),
@@ -342,8 +425,9 @@ class Trainer:
                     aux_self = torch.cat([aux_self, obs.self_obs[..., truth.self_obs.shape[-1]:]],
                                          dim=-1)
                 buf["aux_self"][t] = aux_self.reshape(n, -1)
-                buf["aux_nbr"][t] = truth.nbr_obs.reshape(n, M, -1)
-                buf["aux_mask"][t] = truth.nbr_mask.reshape(n, M)
+                aux_nbr, aux_mask = self._fit(truth.nbr_obs, truth.nbr_mask)
+                buf["aux_nbr"][t] = aux_nbr.reshape(n, M, -1)
+                buf["aux_mask"][t] = aux_mask.reshape(n, M)
             # The action is held for decision_period simulator steps (ML-Agents'
             # DecisionRequester); the rewards in between add up to this decision's reward.
             r_sum = torch.zeros(B, F)
@@ -443,7 +527,7 @@ class Trainer:
 
     def policy_meta(self) -> dict[str, str]:
         return {"algo": "ppo", "encoder": self.cfg.encoder,
-                "n_max": str(self.params.scenario.n_max), "hidden": str(self.cfg.hidden),
+                "n_max": str(self.n_max), "hidden": str(self.cfg.hidden),
                 "fuse": self.cfg.fuse, "memory": str(int(self.cfg.memory)),
                 "residual": str(self.cfg.residual),
                 "decision_period": str(self.cfg.decision_period),
@@ -457,14 +541,29 @@ class Trainer:
         t: dict[str, torch.Tensor] = dict(opt_t)
         t["rng.sim"] = self.sim_gen.get_state()
         t["rng.sample"] = self.sample_gen.get_state()
+        info = {"update": self.update, "optimizer": opt_info, "last_episode": self.last_episode}
+        if not self.pool:
+            t.update(self._rollout_tensors())
+            return t, info
+        # a pool: every member that has run so far, each under its own prefix
+        self._store_member()
+        started = [k for k, m in enumerate(self.pool) if m.out is not None]
+        active = self.member
+        for k in started:
+            self._load_member(k)
+            t.update({f"pool{k}.{name}": v for name, v in self._rollout_tensors().items()})
+        self._load_member(active)
+        info["pool_started"] = started
+        return t, info
+
+    def _rollout_tensors(self) -> dict[str, torch.Tensor]:
+        """The active environments' rollout state (of the active pool member)."""
         assert self.out is not None
-        t.update(rollout_state_tensors(self.out, self.ep_return, self.ep_error,
-                                       self.ep_attacked))
+        t = rollout_state_tensors(self.out, self.ep_return, self.ep_error, self.ep_attacked)
         t["ep.len"], t["ep.limit"] = self.ep_len, self.ep_limit
         if self.memory is not None:
             t.update({f"memory.{k}": v for k, v in self.memory._asdict().items()})
-        info = {"update": self.update, "optimizer": opt_info, "last_episode": self.last_episode}
-        return t, info
+        return t
 
     def load_state(self, policy: dict[str, torch.Tensor], resume: dict[str, torch.Tensor],
                    info: dict) -> None:
@@ -475,6 +574,24 @@ class Trainer:
         restore_optimizer(self.opt, resume, info["optimizer"])
         self.sim_gen.set_state(resume["rng.sim"])
         self.sample_gen.set_state(resume["rng.sample"])
+        self.update = int(info["update"])
+        self.last_episode = info.get("last_episode")
+        if not self.pool:
+            self._restore_rollout(resume, info)
+            return
+        if "pool_started" not in info:
+            raise ValueError("resume file: no pool state (a run saved with one scenario, "
+                             "resumed with a pool)")
+        for k in info["pool_started"]:
+            prefix = f"pool{k}."
+            self._load_member(k)
+            self._restore_rollout({n[len(prefix):]: v for n, v in resume.items()
+                                   if n.startswith(prefix)}, info)
+            self._store_member()
+        self._load_member(self.update % len(self.pool))
+
+    def _restore_rollout(self, resume: dict[str, torch.Tensor], info: dict) -> None:
+        """Inverse of :meth:`_rollout_tensors`, into the active member."""
         self.out, self.ep_return, self.ep_error, self.ep_attacked = restore_rollout_state(
             resume, self.params)
         B = self.ep_return.shape[0]
@@ -484,8 +601,6 @@ class Trainer:
                        torch.full((B,), int(info["ep_len"]), dtype=torch.long))
         self.ep_limit = (resume["ep.limit"].clone() if "ep.limit" in resume else
                          torch.full((B,), T, dtype=torch.long))
-        self.update = int(info["update"])
-        self.last_episode = info.get("last_episode")
         if self.cfg.memory:
             missing = [k for k in leader_memory.LeaderMemory._fields if f"memory.{k}" not in resume]
             if missing:
@@ -499,24 +614,35 @@ def build_trainer(cfg: PPOConfig) -> Trainer:
     """A fresh trainer for ``cfg`` (networks seeded with ``cfg.seed``)."""
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
-    scen = load_scenario(cfg.scenario)
-    params = SimParams.from_scenario(scen)
-    update_size = cfg.n_envs * scen.n_followers * cfg.horizon
+    scenarios = load_training_pool(cfg.scenario)
+    scen = scenarios[0]
+    n_envs = [cfg.n_envs] if len(scenarios) == 1 else [pool_envs(cfg.n_envs, sc)
+                                                          for sc in scenarios]
+    update_size = min(b * sc.n_followers * cfg.horizon
+                      for b, sc in zip(n_envs, scenarios, strict=True))
+    n_max = max(sc.n_max for sc in scenarios)
     if cfg.batch_size > update_size:
         raise ConfigError(f"config field 'batch_size': {cfg.batch_size} is larger than the "
                           f"rollout buffer (n_envs x followers x horizon = {update_size}); "
                           "no minibatch would be drawn")
     torch.manual_seed(cfg.seed)
-    actor = Actor(cfg.encoder, scen.n_max, cfg.hidden, cfg.init_log_std, cfg.normalize,
+    # the residual law's constants are the first member's (a pool's drone models may differ)
+    actor = Actor(cfg.encoder, n_max, cfg.hidden, cfg.init_log_std, cfg.normalize,
                   residual=cfg.residual, tau=velocity_time_constant(scen),
                   v_max=scen.dynamics.v_max, fuse=cfg.fuse, memory=cfg.memory)
-    critic = Critic(cfg.encoder, scen.n_max, cfg.hidden, cfg.normalize, fuse=cfg.fuse,
+    critic = Critic(cfg.encoder, n_max, cfg.hidden, cfg.normalize, fuse=cfg.fuse,
                     memory=cfg.memory)
     opt = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()), lr=cfg.lr)
-    return Trainer(cfg, params, actor, critic, opt,
+    members = []
+    for b, sc in zip(n_envs, scenarios, strict=True):
+        params = SimParams.from_scenario(sc)
+        members.append(PoolMember(params, make_step_fn(params, cfg.sim), b))
+    first = members[0]
+    return Trainer(cfg, first.params, actor, critic, opt,
                    torch.Generator().manual_seed(cfg.seed),
                    torch.Generator().manual_seed(cfg.seed + 1_000_003),
-                   make_step_fn(params, cfg.sim))
+                   first.step_fn, n_envs=first.n_envs, n_max=n_max,
+                   pool=members if len(members) > 1 else [])
 
 
 LOG_FIELDS = ["update", "steps", "wall_s", "samples_per_s", "mean_step_reward",
@@ -545,7 +671,7 @@ def train_ppo(cfg: PPOConfig, out_dir: str | Path, resume: bool = False,
         start_run(out, cfg)
     log = RunLog(out, LOG_FIELDS, tr.update)
     ck_at = checkpoint_updates(tr.n_updates, cfg.checkpoints)
-    bar = tqdm(total=tr.n_updates * tr.update_size, initial=tr.steps_done, unit="step",
+    bar = tqdm(total=tr.steps_after(tr.n_updates), initial=tr.steps_done, unit="step",
                unit_scale=True, disable=not progress, desc=f"ppo-{cfg.encoder}")
     t_start = time.perf_counter()
     steps_at_start = tr.steps_done

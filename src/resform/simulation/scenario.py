@@ -48,6 +48,11 @@ TRAINING_SCENARIOS = ("train", "train-tilt", "train-tilt30", "train-blackout")
 #: The validation set (scripts/make_validation_set.py): what selection is scored on, never
 #: the seven missions (docs/scenarios.md, "Validation scenarios").
 VALIDATION_SCENARIOS = tuple(f"val-{k:02d}" for k in range(12))
+#: The randomised training scenarios (scripts/make_dr_pool.py), members of ``train-dr``.
+DR_SCENARIOS = tuple(f"dr-{k:02d}" for k in range(16))
+#: Built-in training pools (``scenarios/pools/``): several scenarios trained on in turn
+#: (:func:`load_training_pool`, docs/scenarios.md "Training pools").
+TRAINING_POOLS = ("train-dr",)
 
 
 class ScenarioError(ValueError):
@@ -560,8 +565,10 @@ def load_scenario(source: str | Path) -> Scenario:
         ScenarioError: unknown name, unreadable file, TOML syntax error, or a bad field.
     """
     src = str(source)
-    if src in BUILTIN_MISSIONS or src in TRAINING_SCENARIOS or src in VALIDATION_SCENARIOS:
-        sub = "validation/" if src in VALIDATION_SCENARIOS else ""
+    if (src in BUILTIN_MISSIONS or src in TRAINING_SCENARIOS or src in VALIDATION_SCENARIOS
+            or src in DR_SCENARIOS):
+        sub = ("validation/" if src in VALIDATION_SCENARIOS else
+               "train-dr/" if src in DR_SCENARIOS else "")
         text = resources.files("resform.simulation").joinpath(
             f"scenarios/{sub}{src}.toml").read_text()
         name, where = src, f"{src}.toml"
@@ -578,3 +585,53 @@ def load_scenario(source: str | Path) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"scenario '{src}': TOML syntax error: {exc}") from exc
     return validate_scenario_dict(raw, name=name, source=where)
+
+
+def load_training_pool(source: str | Path) -> list[Scenario]:
+    """The scenarios a trainer trains on, in turn: a built-in pool name
+    (``TRAINING_POOLS``), a pool file (TOML with ``members``, a list of built-in scenario
+    names or scenario files relative to the pool file, and optional ``name`` and
+    ``description``), or else one scenario (:func:`load_scenario`): a list of one.
+
+    Raises:
+        ScenarioError: a bad pool file (the field named), or a bad member scenario.
+    """
+    src = str(source)
+    if src in TRAINING_POOLS:
+        text = resources.files("resform.simulation").joinpath(
+            f"scenarios/pools/{src}.toml").read_text()
+        base: Path | None = None
+    else:
+        path = Path(src)
+        if not path.is_file() or path.suffix != ".toml":
+            return [load_scenario(src)]
+        text = path.read_text()
+        base = path.parent
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError:
+        if base is None:
+            raise
+        return [load_scenario(src)]  # not a pool: let the scenario loader name the error
+    if "members" not in raw:
+        return [load_scenario(src)]
+    unknown = sorted(set(raw) - {"name", "description", "members"})
+    if unknown:
+        raise ScenarioError(f"pool '{src}': pool field '{unknown[0]}': unknown field "
+                            "(a pool holds name, description and members)")
+    members = raw["members"]
+    if (not isinstance(members, list) or not members
+            or not all(isinstance(m, str) and m for m in members)):
+        raise ScenarioError(f"pool '{src}': pool field 'members': must be a non-empty list "
+                            "of scenario names or files")
+    out = []
+    for m in members:
+        builtin = (m in BUILTIN_MISSIONS or m in TRAINING_SCENARIOS or m in VALIDATION_SCENARIOS
+                   or m in DR_SCENARIOS)
+        out.append(load_scenario(m if builtin or base is None else base / m))
+    dts = {sc.dt for sc in out}
+    if len(dts) > 1:
+        raise ScenarioError(f"pool '{src}': pool field 'members': every member needs the "
+                            f"same dt (decisions are held a fixed number of steps), got "
+                            f"{sorted(dts)}")
+    return out
