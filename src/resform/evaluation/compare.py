@@ -8,7 +8,8 @@ The protocol, all of it here:
    (``--steps``, default 3 M) and the same rollout layout (``LAYOUT``); issue 14's pair
    ``gat-memory`` (the leader memory, ``PPOConfig.memory``) and ``gat-estimate-blackout``
    (the same without it) train on ``train-blackout`` instead, and ``gat-residual`` is
-   ``gat-estimate`` with the residual actor (``PPOConfig.residual``). Beside them, rows
+   ``gat-estimate`` with the residual actor (``PPOConfig.residual``), and ``gat-dr`` is
+   ``gat-memory`` on the randomised pool ``train-dr``. Beside them, rows
    that use no reinforcement learning: ``est-<encoder>`` (the displacement law on a link
    estimator fitted by regression, ``resform.learning.estimator``, one fit per seed, its
    one recipe untuned) and the learning-free ``nbr-displacement`` and
@@ -88,6 +89,11 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # before any run), on gat-estimate's pool; it differs from gat-estimate in that only
     "gat-residual": {"algo": "ppo", "encoder": "gat", "fuse": "estimate", "aux_coef": 1.0,
                      "residual": 0.3},
+    # issue 14's general policy: gat-memory on the randomised pool train-dr. Eager: the
+    # pool's 20 members would take about 20 min of compiling per trial (the quadrotor's
+    # step 2.3 min), which the compiled step's speed-up at 16 environments does not repay.
+    "gat-dr": {"algo": "ppo", "encoder": "gat", "fuse": "estimate", "aux_coef": 1.0,
+               "memory": True, "scenario": "train-dr", "sim": "eager"},
 }
 #: The displacement law on a link estimator fitted by regression, one per encoder.
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",
