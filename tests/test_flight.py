@@ -346,17 +346,19 @@ def test_nominal_paper_flight(rig_factory, gat_policy: OnnxPolicy, tmp_path: Pat
     Bounds, per follower, over the mission (formation error ||p_i - p_1 - p*_1i||):
 
     * f3, f4, f5 (leader link always up): mean < 0.30 m, and < 0.45 m at every tick after
-      2 s of settling. The simulator gives this policy 0.08 m mean / 0.09 m max on the same
-      scenario (``resform.evaluation`` rollout of one 20 s episode: this formation, path
-      and jammer, leader at (0, -1.5, 1), followers on their slots); the paper's GAT
+      2 s of settling. The simulator gives the GAT shipped on 2026-12-21 0.07 m mean on
+      the same scenario (``resform eval --controller gat`` of one 20 s episode, seed 0:
+      this formation, path and jammer, leader at (0, -1.5, 1), followers on their slots;
+      the GAT shipped before it, 0.08 m mean / 0.09 m max); the paper's GAT
       column is 0.20-0.30 m on the trained missions and this formation is unseen; the
       margin covers the fake drones' slower velocity loop (tau 0.15 s vs 0.1 s), 30 Hz
       control and the mocap/UDP latency. 0.45 m also keeps each of them closer to its own
       slot than to any other (spacing 0.8 m).
     * f2, jammed while within 3 m of the jammer (a quarter of the flight): its only
       neighbour in formation, f3, sits exactly at d_c = 0.8 m, so most of the time it is
-      blind and drifts (the simulator: 0.21 m mean, 1.03 m max over the episode, jammed
-      60 % of it; an earlier shipped GAT seed drifted to 2.1 m). Bound:
+      blind and drifts (the simulator: 0.15 m mean over the episode, jammed 62 % of it;
+      the GAT shipped before, 0.21 m mean, 1.03 m max; an earlier seed drifted to 2.1 m).
+      Bound:
       mean < 0.80 m and max < 1.60 m (two slot spacings: it stays with the formation and
       comes back when the link returns).
     """
