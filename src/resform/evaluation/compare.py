@@ -85,6 +85,10 @@ VARIANTS: dict[str, dict[str, Any]] = {
                               "aux_coef": 1.0, "scenario": "train-blackout"},
     "gat-memory": {"algo": "ppo", "encoder": "gat", "fuse": "estimate", "aux_coef": 1.0,
                    "memory": True, "scenario": "train-blackout"},
+    # issue 14: the memory on gat-estimate's own pool (after the blackout pool was found
+    # to ruin training, docs/design.md); it differs from gat-estimate in memory only
+    "gat-memory-tilt30": {"algo": "ppo", "encoder": "gat", "fuse": "estimate",
+                          "aux_coef": 1.0, "memory": True},
     # issue 14: the displacement law plus a correction of at most 0.3 v_max (chosen once,
     # before any run), on gat-estimate's pool; it differs from gat-estimate in that only
     "gat-residual": {"algo": "ppo", "encoder": "gat", "fuse": "estimate", "aux_coef": 1.0,
