@@ -7,7 +7,8 @@ The protocol, all of it here:
    and SAC with the flatten encoder, all on ``train-tilt30`` with the same agent-step budget
    (``--steps``, default 3 M) and the same rollout layout (``LAYOUT``); issue 14's pair
    ``gat-memory`` (the leader memory, ``PPOConfig.memory``) and ``gat-estimate-blackout``
-   (the same without it) train on ``train-blackout`` instead, and ``gat-residual`` is
+   (the same without it) train on ``train-blackout`` instead, ``gat-memory-tilt30`` is
+   ``gat-estimate`` with the memory, and ``gat-residual`` is
    ``gat-estimate`` with the residual actor (``PPOConfig.residual``), and ``gat-dr`` is
    ``gat-memory`` on the randomised pool ``train-dr``. Beside them, rows
    that use no reinforcement learning: ``est-<encoder>`` (the displacement law on a link
