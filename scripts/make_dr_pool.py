@@ -17,9 +17,8 @@ from __future__ import annotations
 
 import argparse
 import random
-from pathlib import Path
 
-from make_validation_set import KINDS, THREATS, TRAJECTORIES, _r, _threat, _trajectory
+from make_validation_set import THREATS, _r, _threat, draw_geometry, head_lines, write_set
 
 DR_THREATS = (*THREATS, "bursts-all", "none")
 
@@ -36,33 +35,17 @@ def _dr_threat(rng: random.Random, kind: str, n: int, centre: tuple[float, float
 
 
 def scenario_text(index: int, rng: random.Random) -> str:
-    kind = KINDS[index % len(KINDS)]
-    n = rng.randint(3, 12)
-    if kind == "grid" and n == 6:
-        n = 7  # never the missions' formation
-    spacing = _r(rng.uniform(0.5, 0.7))
-    traj = _trajectory(rng, TRAJECTORIES[index % len(TRAJECTORIES)], speeds=(0.5, 2.8))
-    centre = (_r(rng.uniform(-2.0, 2.0)), _r(rng.uniform(-2.0, 2.0)), _r(rng.uniform(0.5, 1.5)))
+    kind, n, spacing, traj, centre = draw_geometry(rng, index, max_followers=12,
+                                                   speeds=(0.5, 2.8))
     threat = DR_THREATS[index % len(DR_THREATS)]
     attack = _dr_threat(rng, threat, n, centre).rstrip("\n")
     noisy = index % 2 == 1
     quad = index % 3 == 2
-    lines = [
+    lines = head_lines(
         f"# Randomised training scenario {index} (scripts/make_dr_pool.py): {kind} of {n}, "
         f"{threat}{', noisy' if noisy else ''}{', quadrotor' if quad else ''}.",
-        f'name = "dr-{index:02d}"',
-        f'description = "train-dr: {kind} of {n} followers, {threat}"',
-        f"seed = {2000 + index}",
-        f"n_max = {min(6, n)}",
-        "",
-        "[formation]",
-        f'shape = {{ kind = "{kind}", n = {n}, spacing = {spacing} }}',
-        "",
-        "[leader]",
-        f"trajectory = {traj}",
-        f'spawn = {{ kind = "ball", center = [{centre[0]}, {centre[1]}, {centre[2]}], '
-        "radius = 0.3 }",
-    ]
+        f"dr-{index:02d}", f"train-dr: {kind} of {n} followers, {threat}", 2000 + index,
+        kind, n, spacing, traj, centre)
     if attack:
         lines += ["", attack]
     if noisy:
@@ -87,11 +70,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1, help="seed of the draws")
     ap.add_argument("--out", required=True, help="directory to write dr-XX.toml into")
     a = ap.parse_args()
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    for name, text in dr_pool(a.count, a.seed).items():
-        (out / name).write_text(text)
-    print(f"{a.count} scenarios -> {out}")
+    write_set(dr_pool(a.count, a.seed), a.out)
     return 0
 
 

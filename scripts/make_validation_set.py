@@ -78,23 +78,29 @@ def _threat(rng: random.Random, kind: str, n: int, centre: tuple[float, float, f
     return head + f'kind = "spoof"\ntargets = "all"\nbias = {bias}\n'
 
 
-def scenario_text(index: int, rng: random.Random) -> str:
-    # Types, threats and kinds cycle (each trajectory and threat type twice in 12, in
-    # different pairings); sizes, speeds, orientations and positions are drawn.
+def draw_geometry(rng: random.Random, index: int, max_followers: int = 10,
+                  speeds: tuple[float, float] = (0.8, 2.5)
+                  ) -> tuple[str, int, float, str, tuple[float, float, float]]:
+    """Scenario ``index``'s formation kind (cycled), follower count, spacing, leader
+    trajectory (type cycled) and leader spawn centre, drawn in this fixed order."""
     kind = KINDS[index % len(KINDS)]
-    n = rng.randint(3, 10)
+    n = rng.randint(3, max_followers)
     if kind == "grid" and n == 6:
         n = 7  # never the missions' formation
     spacing = _r(rng.uniform(0.5, 0.7))
-    traj = _trajectory(rng, TRAJECTORIES[index % len(TRAJECTORIES)])
+    traj = _trajectory(rng, TRAJECTORIES[index % len(TRAJECTORIES)], speeds)
     centre = (_r(rng.uniform(-2.0, 2.0)), _r(rng.uniform(-2.0, 2.0)), _r(rng.uniform(0.5, 1.5)))
-    threat = THREATS[(index + index // len(THREATS)) % len(THREATS)]
-    lines = [
-        f"# Validation scenario {index} (scripts/make_validation_set.py): {kind} of {n}, "
-        f"{threat}.",
-        f'name = "val-{index:02d}"',
-        f'description = "validation: {kind} of {n} followers, {threat}"',
-        f"seed = {1000 + index}",
+    return kind, n, spacing, traj, centre
+
+
+def head_lines(comment: str, name: str, description: str, seed: int, kind: str, n: int,
+               spacing: float, traj: str, centre: tuple[float, float, float]) -> list[str]:
+    """The TOML lines of a generated scenario up to its threat."""
+    return [
+        comment,
+        f'name = "{name}"',
+        f'description = "{description}"',
+        f"seed = {seed}",
         f"n_max = {min(6, n)}",
         "",
         "[formation]",
@@ -104,10 +110,29 @@ def scenario_text(index: int, rng: random.Random) -> str:
         f"trajectory = {traj}",
         f'spawn = {{ kind = "ball", center = [{centre[0]}, {centre[1]}, {centre[2]}], '
         "radius = 0.3 }",
-        "",
-        _threat(rng, threat, n, centre).rstrip("\n"),
     ]
+
+
+def scenario_text(index: int, rng: random.Random) -> str:
+    # Types, threats and kinds cycle (each trajectory and threat type twice in 12, in
+    # different pairings); sizes, speeds, orientations and positions are drawn.
+    kind, n, spacing, traj, centre = draw_geometry(rng, index)
+    threat = THREATS[(index + index // len(THREATS)) % len(THREATS)]
+    lines = head_lines(
+        f"# Validation scenario {index} (scripts/make_validation_set.py): {kind} of {n}, "
+        f"{threat}.", f"val-{index:02d}", f"validation: {kind} of {n} followers, {threat}",
+        1000 + index, kind, n, spacing, traj, centre)
+    lines += ["", _threat(rng, threat, n, centre).rstrip("\n")]
     return "\n".join(lines) + "\n"
+
+
+def write_set(files: dict[str, str], out: str) -> None:
+    """Write ``{file name: text}`` into the directory ``out`` (made if missing)."""
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, text in files.items():
+        (folder / name).write_text(text)
+    print(f"{len(files)} scenarios -> {folder}")
 
 
 def validation_set(count: int, seed: int) -> dict[str, str]:
@@ -122,11 +147,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of the draws")
     ap.add_argument("--out", required=True, help="directory to write val-XX.toml into")
     a = ap.parse_args()
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    for name, text in validation_set(a.count, a.seed).items():
-        (out / name).write_text(text)
-    print(f"{a.count} scenarios -> {out}")
+    write_set(validation_set(a.count, a.seed), a.out)
     return 0
 
 
