@@ -609,10 +609,8 @@ def load_training_pool(source: str | Path) -> list[Scenario]:
         base = path.parent
     try:
         raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError:
-        if base is None:
-            raise
-        return [load_scenario(src)]  # not a pool: let the scenario loader name the error
+    except tomllib.TOMLDecodeError:  # the scenario loader names the syntax error
+        return [load_scenario(src)]
     if "members" not in raw:
         return [load_scenario(src)]
     unknown = sorted(set(raw) - {"name", "description", "members"})
