@@ -10,7 +10,8 @@ The protocol, all of it here:
    (the same without it) train on ``train-blackout`` instead, ``gat-memory-tilt30`` is
    ``gat-estimate`` with the memory, and ``gat-residual`` is
    ``gat-estimate`` with the residual actor (``PPOConfig.residual``), and ``gat-dr`` is
-   ``gat-memory`` on the randomised pool ``train-dr``. Beside them, rows
+   ``gat-memory`` on the randomised pool ``train-dr``, ``gat-residual-dr`` ``gat-residual``
+   with the memory on it. Beside them, rows
    that use no reinforcement learning: ``est-<encoder>`` (the displacement law on a link
    estimator fitted by regression, ``resform.learning.estimator``, one fit per seed, its
    one recipe untuned) and the learning-free ``nbr-displacement`` and
@@ -99,6 +100,13 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # step 2.3 min), which the compiled step's speed-up at 16 environments does not repay.
     "gat-dr": {"algo": "ppo", "encoder": "gat", "fuse": "estimate", "aux_coef": 1.0,
                "memory": True, "scenario": "train-dr", "sim": "eager"},
+    # issue 14's second candidate for the general policy (added before either trained):
+    # gat-residual with the memory on train-dr, so that a jammed follower with no linked
+    # neighbour flies the law on the readout's blend of memory and neighbours. gat-dr and
+    # it are chosen between on the validation set only.
+    "gat-residual-dr": {"algo": "ppo", "encoder": "gat", "fuse": "estimate",
+                        "aux_coef": 1.0, "memory": True, "residual": 0.3,
+                        "scenario": "train-dr", "sim": "eager"},
 }
 #: The displacement law on a link estimator fitted by regression, one per encoder.
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",
