@@ -2,6 +2,8 @@
 
 Classical controllers are built from the scenario; learned ones (``gat``, ``ppo``,
 ``sac``) are loaded from a policy directory when the learning package provides them.
+``guard-<name>`` is any of them behind the spoofing check of
+:mod:`resform.control.spoofing` (``guard-gat``, ``guard-pred-displacement``, ...).
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from resform.control.classical import CLASSICAL
+from resform.control.spoofing import SpoofGuard
 from resform.evaluation.rollout import Controller
 from resform.simulation.scenario import Scenario
 
@@ -18,6 +21,8 @@ LEARNED_NAMES = ("ppo", "sac", "gat")
 EXTRA_CLASSICAL = ("nbr-displacement", "pred-displacement")
 #: The displacement law on a learned link estimator (resform.learning.estimator).
 ESTIMATOR_NAMES = ("est-displacement",)
+#: ``GUARD + name``: controller ``name`` behind the spoofing guard.
+GUARD = "guard-"
 DISPLAY = {"distance": "Distance", "displacement": "Displacement", "angle": "Angle",
            "nbr-displacement": "Nbr-displacement", "pred-displacement": "Pred-displacement",
            "est-displacement": "Est-displacement",
@@ -42,6 +47,8 @@ def available_controllers() -> list[str]:
 def make_controller(name: str, scenario: Scenario, policy_dir: str | Path | None = None
                     ) -> Controller:
     """Build controller ``name`` for ``scenario`` (``policy_dir`` for a user's own run)."""
+    if name.startswith(GUARD):
+        return SpoofGuard(make_controller(name[len(GUARD):], scenario, policy_dir), scenario.dt)
     if name in CLASSICAL:
         return CLASSICAL[name](scenario)
     if name in ESTIMATOR_NAMES:

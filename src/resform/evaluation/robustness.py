@@ -16,7 +16,9 @@ full report and its reading. A cell's row (``robustness.json``):
 * ``spoofed_fraction``: follower-steps with the flag up and false leader data;
 * ``linked_error`` / ``jammed_error``: the mean formation error over the follower-steps
   with the flag up / down (``None`` where there is none); a spoofed step counts as linked
-  (that is what the follower believes).
+  (that is what the follower believes);
+* ``detection_rate`` / ``false_alarm_rate``: a ``guard-<name>`` controller's spoofing
+  flags (:mod:`resform.evaluation.rollout`, ``spoof_detection``); absent for the others.
 
 Cells run in worker processes (``workers``) or as Ray tasks (``ray``), each with one torch
 thread, so the numbers do not depend on how the work is spread (tested).
@@ -283,6 +285,7 @@ def cell_row(roll: Rollout, cell: Cell) -> dict:
         "linked_error": _mean_or_none(roll.formation_error, linked),
         "jammed_error": _mean_or_none(roll.formation_error, roll.attacked),
         "episodes": summ["episodes"], "seed": roll.seed,
+        **summ.get("spoof_detection", {}),
     }
 
 

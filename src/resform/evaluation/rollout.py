@@ -10,6 +10,12 @@ Metric definitions (PAPER-NOTES section 6, ``docs/metrics.md``):
   collision distance at one step; ``collision_rate = collisions / T_max`` per episode,
   averaged over episodes.
 * ``attacked_fraction``: the fraction of follower-steps whose leader link was jammed.
+* ``spoof_detection`` (only for a controller that reports suspected followers, the
+  ``guard-<name>`` of :mod:`resform.control.spoofing`): ``detection_rate``, the fraction
+  of spoofed follower-steps (flag up, false leader data) it suspected, and
+  ``false_alarm_rate``, the fraction of honestly linked follower-steps it suspected
+  (``None`` where there is no such step); a step's flag is the one the controller acted
+  on, paired with the link state it was measured in.
 
 All controllers are evaluated on identical initial conditions for a given seed.
 
@@ -63,7 +69,9 @@ class Rollout:
     formation_error ``[T, E, F]``; collisions ``[T, E]``; attacked ``[T, E, F]`` bool;
     positions ``[T + 1, E, N, 3]`` (includes the spawn); attacker_pos ``[E, A, 3]``;
     reward ``[T, E, F]``; spoofed ``[T, E, F]`` bool (link up but carrying false leader
-    data; ``None`` in rollouts recorded before it existed)."""
+    data; ``None`` in rollouts recorded before it existed); suspected ``[T, E, F]`` bool
+    (the controller's spoofing flags, on the measurements it acted on at each step;
+    ``None`` for a controller that reports none)."""
 
     scenario: Scenario
     controller: str
@@ -75,6 +83,7 @@ class Rollout:
     attacker_pos: np.ndarray
     reward: np.ndarray
     spoofed: np.ndarray | None = None
+    suspected: np.ndarray | None = None
 
     @property
     def dt(self) -> float:
@@ -94,6 +103,17 @@ class Rollout:
                 f"{found[0]} is {found[1]}, not a finite number; nothing written")
         return summ
 
+    def spoof_detection(self) -> dict | None:
+        """``detection_rate`` / ``false_alarm_rate`` (module docstring), or ``None``."""
+        if self.suspected is None or self.spoofed is None:
+            return None
+        # the flag at step t is raised on the measurements after step t - 1, whose link
+        # state is step t - 1's record: pair them (step 0's flag has no record before it)
+        sus, spoofed = self.suspected[1:], self.spoofed[:-1]
+        honest = ~self.attacked[:-1] & ~spoofed
+        rate = lambda pool: float(sus[pool].mean()) if pool.any() else None  # noqa: E731
+        return {"detection_rate": rate(spoofed), "false_alarm_rate": rate(honest)}
+
     def _summary(self) -> dict:
         T = self.scenario.episode_steps
         ef_ep_f = self.formation_error.mean(axis=0)  # [E, F]
@@ -111,6 +131,7 @@ class Rollout:
             "collision_rate": float(cr_ep.mean()),
             "attacked_fraction": float(self.attacked.mean()),
             "return_mean": float(self.reward.sum(axis=0).mean()),
+            **({} if self.suspected is None else {"spoof_detection": self.spoof_detection()}),
             "per_episode": [
                 {
                     "formation_error": float(ef_ep_f[e].mean()),
@@ -143,11 +164,15 @@ def run_episodes(scenario: Scenario, controller: Controller, name: str, episodes
     att = np.zeros((T, E, F), bool)
     rew = np.zeros((T, E, F), np.float32)
     spf = np.zeros((T, E, F), bool)
+    sus = np.zeros((T, E, F), bool)
+    reports = hasattr(controller, "suspected")
     pos = np.zeros((T + 1, E, N, 3), np.float32)
     pos[0] = out.state.pos.numpy()
     for t in trange(T, desc=f"{name} on {scenario.name}", disable=not progress, unit="step",
                     leave=False):
         action = controller(out.meas, out.obs)
+        if reports:
+            sus[t] = np.asarray(controller.suspected)
         out = sim.step(out.state, action)
         m = out.metrics
         ef[t] = m["formation_error"].numpy()
@@ -157,4 +182,4 @@ def run_episodes(scenario: Scenario, controller: Controller, name: str, episodes
         spf[t] = m["spoofed"].numpy()
         pos[t + 1] = out.state.pos.numpy()
     return Rollout(scenario, name, seed, ef, col, att, pos, out.state.attacker_pos.numpy(), rew,
-                   spf)
+                   spf, sus if reports else None)
