@@ -649,17 +649,19 @@ def _fake_cli_config(tmp_path: Path, policy: str, first_ip: int) -> Path:
     return cfg_path
 
 
-def test_fly_without_torch(tmp_path: Path) -> None:
-    """``resform fly`` with the shipped GAT (its shipped ``policy.onnx``) in a process where
-    ``import torch`` fails: observations, leader path, policy and links need no torch."""
+@pytest.mark.parametrize("name", ["gat", "gat-dr"])
+def test_fly_without_torch(tmp_path: Path, name: str) -> None:
+    """``resform fly`` with a shipped policy (its shipped ``policy.onnx``; ``gat-dr``
+    carries its leader memory per drone) in a process where ``import torch`` fails:
+    observations, memory, leader path, policy and links need no torch."""
     import subprocess
     import sys
 
     from resform.learning.locate import shipped_policy_names
 
-    if "gat" not in shipped_policy_names():
-        pytest.skip("the shipped GAT policy is not installed")
-    cfg_path = _fake_cli_config(tmp_path, "gat", 40)
+    if name not in shipped_policy_names():
+        pytest.skip(f"the shipped policy {name} is not installed")
+    cfg_path = _fake_cli_config(tmp_path, name, 40)
     log_path = tmp_path / "notorch.jsonl"
     code = (
         "import sys\n"
@@ -695,7 +697,7 @@ def test_shipped_onnx_matches_its_weights() -> None:
         assert policy.metadata["weights_sha256"] == file_sha256(
             shipped_dir() / name / "policy.safetensors")
         actor, _ = load_actor(name)
-        so = torch.randn(7, 10, generator=gen)
+        so = torch.randn(7, policy.self_dim, generator=gen)  # 17 columns with the memory
         nb = torch.randn(7, policy.n_max, 6, generator=gen)
         mask = torch.rand(7, policy.n_max, generator=gen) < 0.5
         with torch.no_grad():

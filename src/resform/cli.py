@@ -161,7 +161,8 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     from resform.evaluation.controllers import available_controllers
     from resform.evaluation.robustness import robustness
 
-    controllers = args.controllers.split(",") if args.controllers else available_controllers()
+    controllers = (args.controllers.split(",") if args.controllers
+                   else available_controllers(general=True))
     policy_dirs = {}
     for pair in args.policy or []:
         name, sep, folder = pair.partition("=")

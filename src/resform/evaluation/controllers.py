@@ -17,6 +17,8 @@ from resform.simulation.scenario import Scenario
 
 CLASSICAL_NAMES = ("distance", "displacement", "angle")
 LEARNED_NAMES = ("ppo", "sac", "gat")
+#: Shipped learned controllers beyond the paper's table: issue 14's general policy.
+GENERAL_NAMES = ("gat-dr",)
 #: Learning-free controllers beyond the paper's three (not in its table; ``--controllers``).
 EXTRA_CLASSICAL = ("nbr-displacement", "pred-displacement")
 #: The displacement law on a learned link estimator (resform.learning.estimator).
@@ -26,22 +28,24 @@ GUARD = "guard-"
 DISPLAY = {"distance": "Distance", "displacement": "Displacement", "angle": "Angle",
            "nbr-displacement": "Nbr-displacement", "pred-displacement": "Pred-displacement",
            "est-displacement": "Est-displacement",
-           "ppo": "PPO", "sac": "SAC", "gat": "GAT", "policy": "Policy"}
+           "ppo": "PPO", "sac": "SAC", "gat": "GAT", "gat-dr": "GAT-DR", "policy": "Policy"}
 
 
 class UnknownControllerError(ValueError):
     """The controller name is not known or its weights are not available."""
 
 
-def available_controllers() -> list[str]:
-    """Controllers usable right now, in the paper's column order."""
+def available_controllers(general: bool = False) -> list[str]:
+    """Controllers usable right now, in the paper's column order; with ``general`` also
+    the shipped general policy (``GENERAL_NAMES``), which is not a column of the paper."""
     names = list(CLASSICAL_NAMES)
     try:
         from resform.learning.policies import shipped_policy_names
     except ImportError:
         return names
     shipped = set(shipped_policy_names())
-    return names + [n for n in LEARNED_NAMES if n in shipped]
+    extra = GENERAL_NAMES if general else ()
+    return names + [n for n in (*LEARNED_NAMES, *extra) if n in shipped]
 
 
 def make_controller(name: str, scenario: Scenario, policy_dir: str | Path | None = None
@@ -59,7 +63,7 @@ def make_controller(name: str, scenario: Scenario, policy_dir: str | Path | None
                 f"controller '{name}' needs the learning package, which is not available"
             ) from exc
         return EstimatorDisplacementController(scenario, policy_dir)
-    if name in LEARNED_NAMES or policy_dir is not None:
+    if name in LEARNED_NAMES or name in GENERAL_NAMES or policy_dir is not None:
         try:
             from resform.learning.policies import load_policy_controller
         except ImportError as exc:
@@ -69,4 +73,5 @@ def make_controller(name: str, scenario: Scenario, policy_dir: str | Path | None
         return load_policy_controller(name, scenario, policy_dir)
     raise UnknownControllerError(
         f"unknown controller '{name}' (known: "
-        f"{', '.join(CLASSICAL_NAMES + EXTRA_CLASSICAL + ESTIMATOR_NAMES + LEARNED_NAMES)})")
+        f"{', '.join(CLASSICAL_NAMES + EXTRA_CLASSICAL + ESTIMATOR_NAMES + LEARNED_NAMES)}, "
+        f"{', '.join(GENERAL_NAMES)}, or {GUARD}<any of them>)")

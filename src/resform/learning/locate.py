@@ -12,7 +12,8 @@ import hashlib
 from importlib import resources
 from pathlib import Path
 
-SHIPPED = ("gat", "ppo", "sac")
+#: The paper's three learned columns, then issue 14's general policy (trained on train-dr).
+SHIPPED = ("gat", "ppo", "sac", "gat-dr")
 
 
 class CheckpointError(RuntimeError):
