@@ -170,3 +170,20 @@ def test_exact_resume_with_a_pool(pool_file, tmp_path, extra):
     b = load_policy_file(part / "final" / "policy.safetensors")
     assert a[1]["n_max"] == "4"
     assert a[0].keys() == b[0].keys() and all(torch.equal(a[0][k], b[0][k]) for k in a[0])
+
+
+def test_linear_reward_replaces_only_the_squared_error_per_member(pool_file):
+    """Known answer: the same seed flies the same first decisions (the reward does not act
+    before an update), and with ``reward_error = linear`` each decision's reward is the
+    squared one plus (e^2 - e) / T_max of the member flown (T_max 24 and 16 here)."""
+    from resform.learning.ppo import build_trainer
+
+    sq = build_trainer(_cfg(pool_file, 10_000, decision_period=1))
+    lin = build_trainer(_cfg(pool_file, 10_000, decision_period=1, reward_error="linear"))
+    for T in (24, 16):  # member 0, then member 1
+        a, b = sq.collect(), lin.collect()
+        torch.testing.assert_close(a["error"], b["error"])
+        e = a["error"]
+        torch.testing.assert_close(b["reward"], a["reward"] + (e * e - e) / T)
+        for tr in (sq, lin):
+            tr.update += 1

@@ -11,11 +11,11 @@ The protocol, all of it here:
    ``gat-estimate`` with the memory, and ``gat-residual`` is
    ``gat-estimate`` with the residual actor (``PPOConfig.residual``), and ``gat-dr`` is
    ``gat-memory`` on the randomised pool ``train-dr``, ``gat-residual-dr`` ``gat-residual``
-   with the memory on it. Beside them, rows
-   that use no reinforcement learning: ``est-<encoder>`` (the displacement law on a link
-   estimator fitted by regression, ``resform.learning.estimator``, one fit per seed, its
-   one recipe untuned) and the learning-free ``nbr-displacement`` and
-   ``pred-displacement`` (one row each, no seeds).
+   with the memory on it, ``gat-dr-linear`` ``gat-dr`` with the linear error reward.
+   Beside them, rows that use no reinforcement learning: ``est-<encoder>`` (the
+   displacement law on a link estimator fitted by regression,
+   ``resform.learning.estimator``, one fit per seed, its one recipe untuned) and the
+   learning-free ``nbr-displacement`` and ``pred-displacement`` (one row each, no seeds).
 2. **Tuning** (``GRIDS``, chosen once before any run, one grid of four points per
    algorithm): PPO learning rate x ``std_final``, SAC learning rate x initial entropy
    coefficient. Two stages, so that the full protocol fits a night: every grid point
@@ -107,6 +107,11 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "gat-residual-dr": {"algo": "ppo", "encoder": "gat", "fuse": "estimate",
                         "aux_coef": 1.0, "memory": True, "residual": 0.3,
                         "scenario": "train-dr", "sim": "eager"},
+    # after both DR candidates held about 0.5 m everywhere: gat-dr with the linear error
+    # reward (PPOConfig.reward_error), its one difference from gat-dr
+    "gat-dr-linear": {"algo": "ppo", "encoder": "gat", "fuse": "estimate", "aux_coef": 1.0,
+                      "memory": True, "scenario": "train-dr", "sim": "eager",
+                      "reward_error": "linear"},
 }
 #: The displacement law on a link estimator fitted by regression, one per encoder.
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",

@@ -135,6 +135,11 @@ class PPOConfig(_Config):
                          "correction bounded by this many units of the normalised action "
                          "(1 = v_max); 0: the network's action alone (the paper's)",
                          ge=0.0, le=2.0)
+    reward_error: Literal["squared", "linear"] = _f(
+        "squared", "the formation term of the reward: squared, the paper's -e_i^2 / T_max; "
+        "linear (ours, issue 14): -e_i / T_max, so that a follower metres off (a blackout, "
+        "a randomised pool's hardest members) does not outweigh the centimetres of the "
+        "rest by orders of magnitude")
     log_every: int = _f(1, "write a CSV row every this many updates", ge=1)
 
     @model_validator(mode="after")

@@ -436,6 +436,8 @@ class Trainer:
                 self._remember()
                 r = self.out.reward
                 err = self.out.metrics["formation_error"]
+                if self.cfg.reward_error == "linear":  # -e^2 / T -> -e / T, the rest kept
+                    r = r + (err * err - err) / float(self.params.scenario.episode_steps)
                 r_sum += r
                 buf["error"][t] += err.reshape(n) / dp
                 self.ep_return += r
