@@ -26,8 +26,10 @@ Gains: k_p = 6.0, k_v = 0.5 (the paper's).
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from typing import Any
 
 import torch
+from array_api_compat import array_namespace
 
 from resform.simulation import memory
 from resform.simulation.core import ACTION_DIM, velocity_time_constant
@@ -36,6 +38,8 @@ from resform.simulation.scenario import Scenario
 
 KP = 6.0
 KV = 0.5
+
+Array = Any
 
 
 class AccelerationController(ABC):
@@ -135,6 +139,18 @@ class AngleController(AccelerationController):
         return self.leader_terms(meas) + self.kp * term
 
 
+def neighbour_slot_error(meas: Measurements) -> tuple[Array, Array]:
+    """The neighbours' view of each follower's slot error, ``e_nbr`` ``[B, F, 3]``: the
+    mean over the sensed neighbours j of ``(p_i - p_j) - (p*_1i - p*_1j) = nbr_offset -
+    nbr_rel`` (each j assumed in its slot; zero where none), and where it exists
+    ``[B, F]`` bool. Array API (the spoofing check runs it on NumPy too)."""
+    xp = array_namespace(meas.ego_vel)
+    w = xp.astype(meas.nbr_mask, meas.ego_vel.dtype)[..., None]  # [B, F, M, 1]
+    n = xp.sum(w, axis=-2)
+    est = xp.sum(w * (meas.nbr_offset - meas.nbr_rel), axis=-2) / xp.clip(n, min=1.0)
+    return est, xp.any(meas.nbr_mask, axis=-1)
+
+
 class NeighbourDisplacementController(AccelerationController):
     """The displacement law with a learning-free estimate of the blanked leader data.
 
@@ -150,12 +166,11 @@ class NeighbourDisplacementController(AccelerationController):
 
     def acceleration(self, meas: Measurements) -> torch.Tensor:
         linked = self.displacement_law(meas)
+        err, has = neighbour_slot_error(meas)
         w = meas.nbr_mask.to(meas.ego_vel.dtype).unsqueeze(-1)  # [B, F, M, 1]
-        n = w.sum(dim=2)  # [B, F, 1]
-        mean = lambda x: (w * x).sum(dim=2) / n.clamp_min(1.0)  # noqa: E731
-        err = mean(meas.nbr_offset - meas.nbr_rel)
-        jammed = -self.kv * (meas.ego_vel - mean(meas.nbr_vel)) - self.kp * err
-        jammed = torch.where(n > 0, jammed, torch.zeros_like(jammed))  # coast: alone
+        nbr_vel = (w * meas.nbr_vel).sum(dim=2) / w.sum(dim=2).clamp_min(1.0)
+        jammed = -self.kv * (meas.ego_vel - nbr_vel) - self.kp * err
+        jammed = torch.where(has.unsqueeze(-1), jammed, torch.zeros_like(jammed))  # alone
         return torch.where(meas.link_up.unsqueeze(-1), linked, jammed)
 
 

@@ -47,6 +47,7 @@ from typing import Any
 
 from array_api_compat import array_namespace
 
+from resform.control.classical import neighbour_slot_error
 from resform.simulation import memory
 from resform.simulation.observation import Measurements, PolicyObservation, policy_observation
 
@@ -75,16 +76,6 @@ def leader_residual(meas: Measurements) -> tuple[Array, Array]:
     defined = meas.link_up & xp.any(row, axis=-1)
     res = _norm((meas.leader_rel - meas.offsets) - view)
     return xp.where(defined, res, xp.zeros_like(res)), defined
-
-
-def neighbour_slot_error(meas: Measurements) -> tuple[Array, Array]:
-    """``e_nbr`` ``[B, F, 3]``, the mean over the sensed neighbours of
-    ``nbr_offset - nbr_rel`` (zero where there is none), and where it exists ``[B, F]``."""
-    xp = array_namespace(meas.ego_vel)
-    w = xp.astype(meas.nbr_mask, meas.ego_vel.dtype)[..., None]  # [B, F, M, 1]
-    n = xp.sum(w, axis=-2)
-    est = xp.sum(w * (meas.nbr_offset - meas.nbr_rel), axis=-2) / xp.clip(n, min=1.0)
-    return est, xp.any(meas.nbr_mask, axis=-1)
 
 
 def as_jammed(meas: Measurements, where: Array) -> Measurements:
