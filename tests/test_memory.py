@@ -93,11 +93,80 @@ def test_the_estimate_head_uses_memory_for_a_jammed_follower_alone():
     src = actor.net._has_source(self_obs, mask)
     assert src.squeeze(-1).tolist() == [1.0, 0.0]
     with torch.no_grad():
-        est = actor.net._readout(torch.zeros(2, actor.net.encoder.out_dim), self_obs)
+        est = actor.net._readout(torch.zeros(2, actor.net.encoder.out_dim), self_obs,
+                                 self_obs, mask)
         star = actor.net._estimated_self_obs(self_obs, est, self_obs[:, 9:10], src)
     assert float(star[0, 9]) == 1.0 and float(star[1, 9]) == 0.0
     torch.testing.assert_close(star[0, 3:9], est[0])
     torch.testing.assert_close(star[1], self_obs[1])
+
+
+
+def _gated(normalize: bool):
+    from resform.learning.networks import Actor
+
+    torch.manual_seed(0)
+    return Actor("gat", 4, 32, normalize=normalize, fuse="estimate", memory=True,
+                 memory_fuse="gate")
+
+
+def test_the_memory_gate_blends_per_row_as_documented():
+    """Gated memory: memory alone with no neighbour, the neighbour readout alone with no
+    memory, a per-field convex blend of the two with both (normalize off: raw units)."""
+    actor = _gated(normalize=False)
+    net = actor.net
+    self_obs = torch.zeros(3, 17)
+    self_obs[:, 10:16] = torch.randn(3, 6)
+    self_obs[:, 16] = torch.tensor([0.3, 1.0, 0.3])  # memory, none, memory
+    mask = torch.tensor([[False] * 4, [True, False, False, False], [True, True, False, False]])
+    feat = torch.randn(3, net.encoder.out_dim)
+    feat[0] = 0.0  # no neighbour: the encoder gives exactly zero
+    with torch.no_grad():
+        est = net._readout(feat, self_obs, self_obs, mask)
+        nbr_only = net.link_readout(feat)
+    torch.testing.assert_close(est[0], self_obs[0, 10:16])
+    torch.testing.assert_close(est[1], nbr_only[1])
+    lo = torch.minimum(self_obs[2, 10:16], nbr_only[2])
+    hi = torch.maximum(self_obs[2, 10:16], nbr_only[2])
+    assert ((est[2] > lo) | torch.isclose(est[2], lo)).all()
+    assert ((est[2] < hi) | torch.isclose(est[2], hi)).all()
+    assert not torch.allclose(est[2], self_obs[2, 10:16])
+    assert not torch.allclose(est[2], nbr_only[2])
+
+
+def test_the_gated_trunk_never_sees_the_memory_of_a_linked_follower():
+    """Gated, the trunk's input is o1's ten columns: a linked follower's action does not
+    depend on the memory columns; a jammed one alone with a memory flies the remembered
+    fields with the flag up, the action of a linked follower on those fields."""
+    actor = _gated(normalize=True)
+    g = torch.Generator().manual_seed(1)
+    actor.net.norm_self.update(torch.randn(500, 17, generator=g))
+    assert actor.net.trunk[0].in_features == 10
+    linked = torch.randn(4, 17, generator=g)
+    linked[:, 9] = 1.0
+    linked[:, 16] = torch.rand(4, generator=g) * 0.9
+    other = linked.clone()
+    other[:, 10:17] = torch.randn(4, 7, generator=g)
+    other[:, 16] = other[:, 16].abs().clamp(max=0.9)
+    mask = torch.zeros(4, 4, dtype=torch.bool)
+    nbr = torch.zeros(4, 4, 6)
+    with torch.no_grad():
+        torch.testing.assert_close(actor(linked, nbr, mask), actor(other, nbr, mask))
+        jammed = linked.clone()
+        jammed[:, 3:10] = 0.0
+        as_linked = linked.clone()
+        as_linked[:, 3:9] = linked[:, 10:16]
+        torch.testing.assert_close(actor(jammed, nbr, mask), actor(as_linked, nbr, mask))
+
+
+def test_memory_gate_needs_memory_and_the_estimate_head():
+    from resform.learning.config import PPOConfig
+
+    with pytest.raises(ValueError, match="memory_fuse"):
+        PPOConfig(memory_fuse="gate", fuse="estimate")
+    with pytest.raises(ValueError, match="memory_fuse"):
+        PPOConfig(memory_fuse="gate", memory=True)
+    PPOConfig(memory_fuse="gate", memory=True, fuse="estimate")
 
 
 TINY = """
@@ -134,7 +203,8 @@ def _cfg(scenario: str, steps: int, **extra):
                      memory=True, **extra)
 
 
-@pytest.mark.parametrize("extra", [{}, {"fuse": "estimate", "aux_coef": 1.0}])
+@pytest.mark.parametrize("extra", [{}, {"fuse": "estimate", "aux_coef": 1.0},
+                                   {"fuse": "estimate", "aux_coef": 1.0, "memory_fuse": "gate"}])
 def test_exact_resume_with_memory(tiny, tmp_path, extra):
     """The memory is part of the rollout state: a run stopped and resumed equals the
     uninterrupted one to the bit (episodes end inside the run: 20 steps, staggered)."""
@@ -193,7 +263,9 @@ def test_trainer_memory_matches_a_fresh_replay_of_its_measurements(tiny):
         assert torch.equal(a, b)
 
 
-def test_memory_policy_exports_and_the_flight_runtime_carries_its_memory(tiny, tmp_path):
+@pytest.mark.parametrize("memory_fuse", ["trunk", "gate"])
+def test_memory_policy_exports_and_the_flight_runtime_carries_its_memory(tiny, tmp_path,
+                                                                           memory_fuse):
     """A memory policy exports with a 17-column o1; onnxruntime matches torch on it; the
     flight runtime appends the memory columns it carries tick to tick, which grow in age
     while a follower is jammed and equal the link fields while it is linked."""
@@ -206,9 +278,11 @@ def test_memory_policy_exports_and_the_flight_runtime_carries_its_memory(tiny, t
     from resform.learning.ppo import train_ppo
 
     run = tmp_path / "run"
-    train_ppo(_cfg(tiny, 96, fuse="estimate", aux_coef=1.0), run, progress=False)
+    train_ppo(_cfg(tiny, 96, fuse="estimate", aux_coef=1.0, memory_fuse=memory_fuse), run,
+              progress=False)
     onnx_path = export_onnx(run, tmp_path / "p.onnx")
     assert onnx_metadata(onnx_path)["memory"] == "1"
+    assert onnx_metadata(onnx_path)["memory_fuse"] == memory_fuse
     pol = OnnxPolicy(onnx_path)
     assert pol.memory and pol.self_dim == 17
     actor, _ = load_actor(run)

@@ -11,7 +11,9 @@ The protocol, all of it here:
    ``gat-estimate`` with the memory, and ``gat-residual`` is
    ``gat-estimate`` with the residual actor (``PPOConfig.residual``), and ``gat-dr`` is
    ``gat-memory`` on the randomised pool ``train-dr``, ``gat-residual-dr`` ``gat-residual``
-   with the memory on it, ``gat-dr-linear`` ``gat-dr`` with the linear error reward.
+   with the memory on it, ``gat-dr-linear`` ``gat-dr`` with the linear error reward, and
+   ``gat-gate-tilt30`` / ``gat-gate-dr`` ``gat-memory-tilt30`` / ``gat-dr`` with the gated
+   memory (``PPOConfig.memory_fuse = "gate"``).
    Beside them, rows that use no reinforcement learning: ``est-<encoder>`` (the
    displacement law on a link estimator fitted by regression,
    ``resform.learning.estimator``, one fit per seed, its one recipe untuned) and the
@@ -112,6 +114,15 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "gat-dr-linear": {"algo": "ppo", "encoder": "gat", "fuse": "estimate", "aux_coef": 1.0,
                       "memory": True, "scenario": "train-dr", "sim": "eager",
                       "reward_error": "linear"},
+    # after the memory in the trunk cost learning even on train-tilt30: the gated memory
+    # (PPOConfig.memory_fuse = "gate"; the trunk sees o1's ten columns, the memory enters
+    # the link estimate only). Each differs from its partner in the gate only:
+    # gat-gate-tilt30 from gat-memory-tilt30, gat-gate-dr from gat-dr.
+    "gat-gate-tilt30": {"algo": "ppo", "encoder": "gat", "fuse": "estimate", "aux_coef": 1.0,
+                        "memory": True, "memory_fuse": "gate"},
+    "gat-gate-dr": {"algo": "ppo", "encoder": "gat", "fuse": "estimate", "aux_coef": 1.0,
+                    "memory": True, "memory_fuse": "gate", "scenario": "train-dr",
+                    "sim": "eager"},
 }
 #: The displacement law on a link estimator fitted by regression, one per encoder.
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",

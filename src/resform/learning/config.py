@@ -129,6 +129,13 @@ class PPOConfig(_Config):
                       "dead-reckoning of the last leader-link sample and its age (7 columns, "
                       "resform.simulation.memory), so a follower jammed with no neighbour "
                       "still has an estimate of the leader")
+    memory_fuse: Literal["trunk", "gate"] = _f(
+        "trunk", "how the leader memory enters the actor (with memory = true): trunk (the "
+        "trunk and the link readout both see its 7 columns) | gate (needs fuse = estimate; "
+        "ours, issue 14): the trunk sees o1's ten columns as without memory, and a jammed "
+        "follower's link estimate is a learned per-field blend g m + (1 - g) F agg of the "
+        "remembered fields and the neighbour readout, the memory alone where it senses no "
+        "neighbour")
     residual: float = _f(0.0, "residual actor (ours, issue 14): the action is the "
                          "displacement law's command on o1 (on o1* with fuse = estimate: "
                          "the link readout's estimate where jammed) plus a learned "
@@ -151,6 +158,10 @@ class PPOConfig(_Config):
         if self.aux_coef > 0 and self.fuse != "estimate":
             raise ValueError("config field 'aux_coef': > 0 trains the link readout, which "
                              f"needs fuse = 'estimate' (fuse is {self.fuse!r})")
+        if self.memory_fuse == "gate" and not (self.memory and self.fuse == "estimate"):
+            raise ValueError("config field 'memory_fuse': 'gate' blends the leader memory "
+                             "into the link estimate, so it needs memory = true and fuse = "
+                             f"'estimate' (memory is {self.memory}, fuse {self.fuse!r})")
         return self
 
 

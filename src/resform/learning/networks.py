@@ -84,6 +84,8 @@ LINK_FLAG = 9
 MEMORY_COLUMNS = slice(OBS_SELF_DIM, OBS_SELF_DIM + MEMORY_DIM)
 MEMORY_AGE = OBS_SELF_DIM + MEMORY_DIM - 1
 FUSE_MODES = ("concat", "estimate")
+#: How the leader memory enters the actor (``memory_fuse``).
+MEMORY_FUSES = ("trunk", "gate")
 
 
 class EncodedMLP(nn.Module):
@@ -108,14 +110,34 @@ class EncodedMLP(nn.Module):
     sees the first ten only, as without memory. With ``estimate`` the link readout becomes
     a small MLP of the encoder feature *and* the memory columns, so that it can weigh the
     dead-reckoned leader data against the neighbours' by the memory's age, and it also
-    serves jammed followers with no neighbour but a remembered sample.
+    serves jammed followers with no neighbour but a remembered sample
+    (``memory_fuse = "trunk"``).
+
+    ``memory_fuse = "gate"`` (ours, issue 14, needs ``estimate``): the memory enters the
+    link estimate only, and the trunk sees o1's ten columns, exactly as without memory. A
+    jammed row's estimate is
+
+        est = g m + (1 - g) F agg,    g = sigmoid(W_g [agg, age feature] + b_g)  in (0, 1)^6
+
+    with ``m`` the remembered link fields (o1[10:16], in the link fields' normalised units)
+    and ``F agg`` the neighbour readout of the memoryless head; ``g`` is forced to 1 on a row
+    with a memory and no neighbour (it flies the dead-reckoned sample, as
+    ``pred-displacement`` does) and to 0 on a row with no memory. The trunk then acts on
+    ``o1*`` as above. Shapes: agg ``[..., H]``, m and est ``[..., 6]``.
     """
 
     def __init__(self, encoder: str, n_max: int, out_dim: int, hidden: int = 256,
-                 normalize: bool = True, fuse: str = "concat", memory: bool = False) -> None:
+                 normalize: bool = True, fuse: str = "concat", memory: bool = False,
+                 memory_fuse: str = "trunk") -> None:
         super().__init__()
         if fuse not in FUSE_MODES:
             raise ValueError(f"fuse must be one of {FUSE_MODES}, not {fuse!r}")
+        if memory_fuse not in MEMORY_FUSES:
+            raise ValueError(f"memory_fuse must be one of {MEMORY_FUSES}, not {memory_fuse!r}")
+        self.gated = memory and memory_fuse == "gate"
+        if self.gated and fuse != "estimate":
+            raise ValueError("memory_fuse = 'gate' needs fuse = 'estimate' (it gates the "
+                             "link estimate)")
         self.fuse = fuse
         self.memory = memory
         self.normalize = normalize
@@ -123,13 +145,18 @@ class EncodedMLP(nn.Module):
         self.norm_self = RunningNorm(self.self_dim)
         self.norm_nbr = RunningNorm(OBS_NBR_DIM)
         self.encoder = make_encoder(encoder, OBS_SELF_DIM, OBS_NBR_DIM, n_max)
-        trunk_in = self.self_dim + (0 if fuse == "estimate" else self.encoder.out_dim)
+        trunk_in = ((OBS_SELF_DIM if self.gated else self.self_dim)
+                    + (0 if fuse == "estimate" else self.encoder.out_dim))
         self.trunk = mlp(trunk_in, hidden, out_dim)
         n_link = LINK_FIELDS.stop - LINK_FIELDS.start
         self.link_readout: nn.Module | None = None
+        self.memory_gate: nn.Linear | None = None
         if fuse == "estimate":
             self.link_readout = (mlp(self.encoder.out_dim + MEMORY_DIM, 64, n_link, layers=1)
-                                 if memory else nn.Linear(self.encoder.out_dim, n_link))
+                                 if memory and not self.gated
+                                 else nn.Linear(self.encoder.out_dim, n_link))
+        if self.gated:
+            self.memory_gate = nn.Linear(self.encoder.out_dim + 1, n_link)
 
     def _load_from_state_dict(self, state_dict: dict, prefix: str, *args: Any) -> None:
         # the link readout was called ``fill`` when the shipped weights were saved
@@ -192,8 +219,9 @@ class EncodedMLP(nn.Module):
         enc, feat = self._encode(self_obs, nbr, mask)
         fields = raw[..., LINK_FIELDS]
         if self.link_readout is not None:
-            est = self._readout(feat, self_obs)
-            out = self.trunk(self._estimated_self_obs(self_obs, est, link, source))
+            est = self._readout(feat, self_obs, raw, mask)
+            trunk_obs = self_obs[..., :OBS_SELF_DIM] if self.gated else self_obs
+            out = self.trunk(self._estimated_self_obs(trunk_obs, est, link, source))
             if with_link:
                 if self.normalize:  # back to raw units (the estimate itself is not clipped)
                     est = (est * torch.sqrt(self.norm_self.var[LINK_FIELDS] + 1e-6)
@@ -212,11 +240,28 @@ class EncodedMLP(nn.Module):
             has = has | (raw_self[..., MEMORY_AGE:MEMORY_AGE + 1] < 1.0)
         return has.to(raw_self.dtype)
 
-    def _readout(self, feat: torch.Tensor, self_obs: torch.Tensor) -> torch.Tensor:
+    def _readout(self, feat: torch.Tensor, self_obs: torch.Tensor, raw_self: torch.Tensor,
+                 mask: torch.Tensor) -> torch.Tensor:
+        """The link-field estimate ``[..., 6]`` in o1's normalised units, from the encoder
+        feature and (with ``memory``) the memory columns of ``self_obs`` (normalised) or,
+        gated, of ``raw_self``."""
         assert self.link_readout is not None
-        if self.memory:
-            feat = torch.cat([feat, self_obs[..., MEMORY_COLUMNS]], dim=-1)
-        return self.link_readout(feat)
+        if not self.memory:
+            return self.link_readout(feat)
+        if not self.gated:
+            return self.link_readout(torch.cat([feat, self_obs[..., MEMORY_COLUMNS]], dim=-1))
+        assert self.memory_gate is not None
+        age = raw_self[..., MEMORY_AGE:MEMORY_AGE + 1]
+        remembered = raw_self[..., MEMORY_COLUMNS.start:MEMORY_AGE]
+        if self.normalize:  # into the units of the link fields the estimate replaces
+            remembered = ((remembered - self.norm_self.mean[LINK_FIELDS])
+                          / torch.sqrt(self.norm_self.var[LINK_FIELDS] + 1e-6)
+                          ).clamp(-self.norm_self.clip, self.norm_self.clip)
+        g = torch.sigmoid(self.memory_gate(torch.cat([feat, age], dim=-1)))
+        known = (age < 1.0).to(g.dtype)
+        has_nbr = mask.any(dim=-1, keepdim=True).to(g.dtype)
+        g = known * (has_nbr * g + (1.0 - has_nbr))  # 1: memory alone, 0: neighbours alone
+        return g * remembered + (1.0 - g) * self.link_readout(feat)
 
     def _estimated_self_obs(self, self_obs: torch.Tensor, est: torch.Tensor,
                             link: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
@@ -226,7 +271,8 @@ class EncodedMLP(nn.Module):
         use = (1.0 - link) * source  # [..., 1]
         flag_up = torch.ones_like(link)
         if self.normalize:  # the normalised value of a raised flag
-            flag_up = self.norm_self(torch.ones_like(self_obs))[..., LINK_FLAG:LINK_FLAG + 1]
+            ones = self_obs.new_ones(self.self_dim)  # o1 may be cut to ten columns (gate)
+            flag_up = self.norm_self(ones)[LINK_FLAG:LINK_FLAG + 1].expand_as(link)
         fields = (1.0 - use) * self_obs[..., LINK_FIELDS] + use * est
         flag = (1.0 - use) * self_obs[..., LINK_FLAG:LINK_FLAG + 1] + use * flag_up
         return torch.cat([self_obs[..., :LINK_FIELDS.start], fields, flag,
@@ -266,7 +312,7 @@ class EncodedMLP(nn.Module):
         target = (self.norm_self(true_self) if self.normalize else true_self)[..., LINK_FIELDS]
         has = self._has_source(raw, mask).squeeze(-1)
         blanked, nbr = self._normalized(raw, nbr, mask)
-        est = self._readout(self._encode(blanked, nbr, mask)[1], blanked)
+        est = self._readout(self._encode(blanked, nbr, mask)[1], blanked, raw, mask)
         sq = ((est - target) ** 2).sum(-1)
         return (sq * has).sum() / has.sum().clamp_min(1.0)
 
@@ -305,7 +351,8 @@ class Actor(nn.Module):
                  init_log_std: float = math.log(1.0 / 3.0), normalize: bool = False,
                  residual: float = 0.0, tau: float = 0.1, v_max: float = 3.0,
                  **net_options: Any) -> None:
-        """``net_options``: the :class:`EncodedMLP` options (``fuse``, ``memory``)."""
+        """``net_options``: the :class:`EncodedMLP` options (``fuse``, ``memory``,
+        ``memory_fuse``)."""
         super().__init__()
         self.net = EncodedMLP(encoder, n_max, ACTION_DIM, hidden, normalize, **net_options)
         self.log_std = nn.Parameter(torch.full((ACTION_DIM,), float(init_log_std)))

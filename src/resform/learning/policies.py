@@ -38,6 +38,7 @@ def load_actor(name_or_dir: str | Path) -> tuple[Actor, dict[str, str]]:
         actor = Actor(meta["encoder"], int(meta["n_max"]), int(meta.get("hidden", 256)),
                       normalize=meta.get("normalize", "0") == "1",
                       fuse=meta.get("fuse", "concat"), memory=meta.get("memory", "0") == "1",
+                      memory_fuse=meta.get("memory_fuse", "trunk"),
                       residual=float(meta.get("residual", "0")))
         actor.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("actor.")})
     except (KeyError, RuntimeError, ValueError) as exc:

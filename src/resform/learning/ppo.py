@@ -531,6 +531,7 @@ class Trainer:
         return {"algo": "ppo", "encoder": self.cfg.encoder,
                 "n_max": str(self.n_max), "hidden": str(self.cfg.hidden),
                 "fuse": self.cfg.fuse, "memory": str(int(self.cfg.memory)),
+                "memory_fuse": self.cfg.memory_fuse,
                 "residual": str(self.cfg.residual),
                 "decision_period": str(self.cfg.decision_period),
                 "normalize": str(int(self.cfg.normalize)),
@@ -631,9 +632,10 @@ def build_trainer(cfg: PPOConfig) -> Trainer:
     # the residual law's constants are the first member's (a pool's drone models may differ)
     actor = Actor(cfg.encoder, n_max, cfg.hidden, cfg.init_log_std, cfg.normalize,
                   residual=cfg.residual, tau=velocity_time_constant(scen),
-                  v_max=scen.dynamics.v_max, fuse=cfg.fuse, memory=cfg.memory)
+                  v_max=scen.dynamics.v_max, fuse=cfg.fuse, memory=cfg.memory,
+                  memory_fuse=cfg.memory_fuse)
     critic = Critic(cfg.encoder, n_max, cfg.hidden, cfg.normalize, fuse=cfg.fuse,
-                    memory=cfg.memory)
+                    memory=cfg.memory, memory_fuse=cfg.memory_fuse)
     opt = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()), lr=cfg.lr)
     members = []
     for b, sc in zip(n_envs, scenarios, strict=True):
