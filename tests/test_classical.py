@@ -171,3 +171,90 @@ def test_pred_displacement_when_the_whole_swarm_is_jammed():
     ef = {c: run_episodes(scen, CLASSICAL[c](scen), c, 4, seed=3).summary()["formation_error"]
           for c in ("displacement", "nbr-displacement", "pred-displacement")}
     assert ef["pred-displacement"] < 0.5 * ef["displacement"] < ef["nbr-displacement"], ef
+
+
+def _chain(link_up, messages_ok=None):
+    """A leader and three followers on a line 0.6 m apart, neighbour range 0.7 m: each
+    follower senses only the drones next to it (F1 the leader and F2, F2 F1 and F3, F3 F2)."""
+    from resform.simulation.observation import measure
+
+    pos = torch.tensor([[[0.0, 0.0, 1.0], [0.6, 0.05, 1.0], [1.2, -0.05, 1.0],
+                         [1.8, 0.1, 1.0]]])
+    vel = torch.tensor([[[0.5, 0.0, 0.0], [0.4, 0.1, 0.0], [0.6, 0.0, 0.0],
+                         [0.5, -0.1, 0.0]]])
+    offsets = torch.tensor([[0.0, 0.0, 0.0], [0.6, 0.0, 0.0], [1.2, 0.0, 0.0],
+                            [1.8, 0.0, 0.0]])
+    meas = measure(pos, vel, torch.tensor([[0.0, 0.3, 0.0]]), torch.tensor([link_up]),
+                   offsets, comm_range=0.7, n_max=2)
+    if messages_ok is not None:
+        meas = meas._replace(messages_ok=torch.tensor([messages_ok]))
+    return meas, pos[:, 1:] - pos[:, :1]
+
+
+def test_relay_carries_the_leader_estimate_hop_by_hop():
+    """Known answer: F1 linked, F2 and F3 jammed with nothing remembered. One round gives F2
+    the exact p_2 - p_1 through F1; F3, two hops away, needs a second round."""
+    from resform.control.classical import relay
+    from resform.simulation import memory
+
+    meas, truth = _chain([True, False, False])
+    mem0 = memory.update(None, meas, 0.02)
+    assert mem0.known.tolist() == [[True, False, False]]
+    one, _ = relay(mem0, meas, hops=1)
+    assert one.known.tolist() == [[True, True, False]]
+    torch.testing.assert_close(one.rel[0, :2], truth[0, :2])
+    two, acc = relay(mem0, meas, hops=2)
+    assert two.known.all()
+    torch.testing.assert_close(two.rel, truth)
+    torch.testing.assert_close(two.vel, torch.tensor([[0.5, 0.0, 0.0]]).expand(1, 3, 3))
+    torch.testing.assert_close(acc, torch.tensor([[0.0, 0.3, 0.0]]).expand(1, 3, 3))
+    torch.testing.assert_close(two.age[0, 1:], torch.tensor([1e-3, 2e-3]))
+
+
+def test_relay_needs_messages_and_prefers_the_freshest_estimate():
+    from resform.control.classical import relay
+    from resform.simulation import memory
+
+    meas, truth = _chain([True, False, False], messages_ok=[True, False, True])
+    mem, _ = relay(memory.update(None, meas, 0.02), meas)
+    assert mem.known.tolist() == [[True, False, False]]  # F2 cut: nothing reaches F2 or F3
+    # F3 holds an old estimate (2 s); F2, freshly relayed, replaces it with the exact one
+    meas, truth = _chain([True, False, False])
+    old = memory.update(None, meas, 0.02)
+    stale = old.rel.clone()
+    stale[:, 1:] += 1.0
+    old = old._replace(rel=stale, age=torch.tensor([[0.0, 5.0, 2.0]]),
+                       known=torch.ones_like(old.known))
+    mem, _ = relay(old, meas)
+    torch.testing.assert_close(mem.rel, truth)
+    # all jammed and the leader out of sight: F3's 0.5 s estimate is the freshest, so F3
+    # keeps its own and F2 takes F3's, moved by the sensed p_3 - p_2
+    lone = meas._replace(link_up=torch.tensor([[False, False, False]]))
+    blind = lone._replace(nbr_mask=lone.nbr_mask & (lone.nbr_index != 0))
+    own = old._replace(age=torch.tensor([[3.0, 3.0, 0.5]]))
+    mem, _ = relay(own, blind)
+    torch.testing.assert_close(mem.rel[0, 2], own.rel[0, 2])
+    torch.testing.assert_close(mem.rel[0, 1], own.rel[0, 2] - (truth[0, 2] - truth[0, 1]))
+    torch.testing.assert_close(mem.age[0], torch.tensor([0.502, 0.501, 0.5]))
+    # F1 jammed but sensing the leader: exact by sensing, and F2, F3 take it from there
+    mem, _ = relay(own, lone)
+    torch.testing.assert_close(mem.rel, truth)
+
+
+def test_relay_displacement_without_messages_is_pred_displacement():
+    """With every message cut (jam_messages on the whole-swarm jammer) the relay controller
+    flies as pred-displacement, the leader that a follower senses by range its one extra
+    (within 1 %); with the messages it is far better on the paper's Circle."""
+    from resform.simulation.scenario import _to_dict, validate_scenario_dict
+
+    raw = _to_dict(load_scenario("circle"))
+    raw["attackers"][0].update(targets="all", jam_messages=True, range=3.0)
+    scen = validate_scenario_dict(raw, name="circle-all-jammed-no-messages")
+    rel = run_episodes(scen, CLASSICAL["relay-displacement"](scen), "relay", 2, seed=3)
+    pred = run_episodes(scen, CLASSICAL["pred-displacement"](scen), "pred", 2, seed=3)
+    a, b = rel.summary()["formation_error"], pred.summary()["formation_error"]
+    assert a != b and abs(a - b) < 0.01 * b, (a, b)
+    circle = load_scenario("circle")
+    ef = {c: run_episodes(circle, CLASSICAL[c](circle), c, 4, seed=3).summary()["formation_error"]
+          for c in ("relay-displacement", "pred-displacement")}
+    assert ef["relay-displacement"] < 0.025 < ef["pred-displacement"], ef

@@ -31,7 +31,7 @@ def _circle_sample(t: float, link_up: bool, b: int = 1):
 
 
 def _to_torch(m: Measurements) -> Measurements:
-    return Measurements(*(torch.as_tensor(x) for x in m))
+    return Measurements(*(None if x is None else torch.as_tensor(x) for x in m))
 
 
 def test_a_turning_leader_is_carried_exactly_through_a_blackout():

@@ -57,7 +57,8 @@ def test_every_cell_is_a_valid_scenario_and_changes_what_its_axis_names():
     assert by["dynamics", "point-mass"].offsets == base.offsets
     assert by["dynamics", "point-mass"].attackers == base.attackers
     quick = rb.build_cells(quick=True)
-    assert {c.axis for c in quick} == set(rb.AXIS_NAMES)
+    # every axis has a CI value but messages-cut (which would change the comparison's cells)
+    assert {c.axis for c in quick} == set(rb.AXIS_NAMES) - {"messages-cut"}
     assert all(c.scenario["episode_steps"] == rb.QUICK_STEPS for c in quick)
 
 
@@ -134,7 +135,7 @@ def test_cli_quick_writes_the_report(tmp_path):
     rows = json.loads((out / "robustness.json").read_text())
     controllers = {r["controller"] for r in rows}
     assert {"displacement", "distance", "angle"} <= controllers
-    assert {r["axis"] for r in rows} == set(rb.AXIS_NAMES)
+    assert {r["axis"] for r in rows} == set(rb.AXIS_NAMES) - {"messages-cut"}
     for r in rows:
         assert set(r) >= {"controller", "axis", "value", "scenario", "formation_error",
                           "collision_rate", "attacked_fraction", "linked_error",

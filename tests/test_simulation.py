@@ -173,7 +173,8 @@ def test_observation_code_gives_the_same_values_on_numpy(select):
     mt = measure(pos, vel, acc, link_t, offsets, 0.8, M, select=select)
     mn = measure(pos.numpy(), vel.numpy(), acc.numpy(), link_n, offsets.numpy(), 0.8, M,
                  self_mask=follower_self_mask(N - 1, xp=xnp), select=select)
-    for name, a, b in zip(mt._fields, mt, mn, strict=True):
+    assert mt.messages_ok is None and mn.messages_ok is None  # the simulator's core sets it
+    for name, a, b in zip(mt._fields[:-1], mt[:-1], mn[:-1], strict=True):
         assert isinstance(b, np.ndarray), name
         np.testing.assert_allclose(b, a.numpy(), atol=1e-6, err_msg=name)
     assert mt.nbr_mask.any() and (~mt.nbr_mask).any()

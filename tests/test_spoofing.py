@@ -97,7 +97,8 @@ def test_numpy_and_torch_agree():
     b = (0.4, -0.3, 0.0)
     samples = [_sample(k * DT, b if 10 <= k < 30 else (0, 0, 0), neighbour="follower")
                for k in range(40)]
-    as_torch = [Measurements(*(torch.as_tensor(x) for x in m)) for m in samples]
+    as_torch = [Measurements(*(None if x is None else torch.as_tensor(x) for x in m))
+                for m in samples]
     assert (_flags(spoofing.SpoofDetector(DT), samples)
             == _flags(spoofing.SpoofDetector(DT), as_torch))
 
@@ -115,9 +116,9 @@ def test_the_guard_hands_a_suspected_follower_a_jammed_link():
     scen = load_scenario("circle")
     law = DisplacementController(scen)
     guard = spoofing.SpoofGuard(DisplacementController(scen), DT)
-    samples = [Measurements(*(torch.as_tensor(x) for x in _sample(k * DT, (0.5, 0, 0)
-                                                                   if k >= 3 else (0, 0, 0))))
-               for k in range(5)]
+    raw = [_sample(k * DT, (0.5, 0, 0) if k >= 3 else (0, 0, 0)) for k in range(5)]
+    samples = [Measurements(*(None if x is None else torch.as_tensor(x) for x in m))
+               for m in raw]
     for k, m in enumerate(samples):
         act = guard(m, policy_observation(m))
         want = law(spoofing.as_jammed(m, torch.tensor([[k >= 3]])))

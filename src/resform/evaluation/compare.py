@@ -17,7 +17,8 @@ The protocol, all of it here:
    Beside them, rows that use no reinforcement learning: ``est-<encoder>`` (the
    displacement law on a link estimator fitted by regression,
    ``resform.learning.estimator``, one fit per seed, its one recipe untuned) and the
-   learning-free ``nbr-displacement`` and ``pred-displacement`` (one row each, no seeds).
+   learning-free ``nbr-displacement``, ``pred-displacement`` and ``relay-displacement``
+   (one row each, no seeds).
 2. **Tuning** (``GRIDS``, chosen once before any run, one grid of four points per
    algorithm): PPO learning rate x ``std_final``, SAC learning rate x initial entropy
    coefficient. Two stages, so that the full protocol fits a night: every grid point
@@ -128,7 +129,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",
                                       "est-flatten": "flatten"}
 #: Learning-free rows (one evaluation, no training seeds).
-CLASSICAL_VARIANTS: tuple[str, ...] = ("nbr-displacement", "pred-displacement")
+CLASSICAL_VARIANTS: tuple[str, ...] = ("nbr-displacement", "pred-displacement",
+                                        "relay-displacement")
 ALL_VARIANTS = (*VARIANTS, *ESTIMATOR_VARIANTS, *CLASSICAL_VARIANTS)
 
 #: The rollout layout of every variant: the trainers' defaults (PPO: the paper's

@@ -20,13 +20,14 @@ LEARNED_NAMES = ("ppo", "sac", "gat")
 #: Shipped learned controllers beyond the paper's table: issue 14's general policy.
 GENERAL_NAMES = ("gat-dr",)
 #: Learning-free controllers beyond the paper's three (not in its table; ``--controllers``).
-EXTRA_CLASSICAL = ("nbr-displacement", "pred-displacement")
+EXTRA_CLASSICAL = ("nbr-displacement", "pred-displacement", "relay-displacement")
 #: The displacement law on a learned link estimator (resform.learning.estimator).
 ESTIMATOR_NAMES = ("est-displacement",)
 #: ``GUARD + name``: controller ``name`` behind the spoofing guard.
 GUARD = "guard-"
 DISPLAY = {"distance": "Distance", "displacement": "Displacement", "angle": "Angle",
            "nbr-displacement": "Nbr-displacement", "pred-displacement": "Pred-displacement",
+           "relay-displacement": "Relay-displacement",
            "est-displacement": "Est-displacement",
            "ppo": "PPO", "sac": "SAC", "gat": "GAT", "gat-dr": "GAT-DR", "policy": "Policy"}
 

@@ -85,6 +85,13 @@ def _dos_all(d: dict, r: float) -> dict:
     return d
 
 
+def _messages_cut(d: dict, r: float) -> dict:
+    # the paper's jammer (F2), which also cuts F2's inter-follower messages: what a
+    # controller that relays leader estimates between followers loses
+    _jammer(d).update(range=r, jam_messages=True)
+    return d
+
+
 def _moving(d: dict, omega: float) -> dict:
     # The jammer circles the leader's own circle centre at 1 m, 1 m below it, jamming every
     # follower within 2 m: it sweeps over the formation at a speed set by omega.
@@ -196,6 +203,10 @@ AXES: tuple[Axis, ...] = (
          _dos_range),
     Axis("dos-all", "jammer range (m), jamming every follower", (1.0, 2.0, 3.0, 4.0),
          (3.0,), _dos_all),
+    # no quick value: the comparison protocol's cell set (the quick cells) stays as it was
+    # when its reports were made; relay-displacement's tests fly this case
+    Axis("messages-cut", "jammer range (m), jamming F2 and cutting its messages",
+         (1.0, 2.0, 3.0, 4.0, 6.0), (), _messages_cut),
     Axis("moving", "moving jammer's angular speed (rad/s), range 2 m, all", (0.25, 0.5, 1.0),
          (1.0,), _moving),
     Axis("duty", "on fraction of a 2 s duty cycle, all in range", (0.25, 0.5, 0.75, 1.0),

@@ -348,6 +348,7 @@ def _observe(params: SimParams, state: SimState, follower_acc: torch.Tensor,
     pos_m, vel_m, acc_m, dist_m = _sensed(params, state, dist)
     meas = measure(pos_m, vel_m, acc_m, link.link_up, params.offsets_all, scen.comm_range,
                    scen.n_max, dist=dist_m, self_mask=params.follower_self, select=select)
+    meas = meas._replace(messages_ok=~link.messages_cut)
     if tp.spoof:
         meas = _spoof(params, state, meas, link, pos_m[:, 0])
     obs = policy_observation(meas)

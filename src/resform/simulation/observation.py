@@ -61,7 +61,10 @@ class Measurements(NamedTuple):
         ``[B, F, 3]`` (zero when jammed); nbr_rel ``[B, F, M, 3]`` (p_j - p_i);
         nbr_vel ``[B, F, M, 3]``; nbr_offset ``[B, F, M, 3]`` (p*_1j - p*_1i);
         nbr_mask ``[B, F, M]`` bool; nbr_index ``[B, F, M]`` int64 agent ids (0 = leader,
-        -1 for padding); offsets ``[F, 3]`` the followers' own slots p*_1i.
+        -1 for padding); offsets ``[F, 3]`` the followers' own slots p*_1i;
+        messages_ok ``[B, F]`` bool, False where an attacker with ``jam_messages`` cuts the
+        follower's inter-follower messages (``None``: every message gets through, e.g. in
+        the flight runtime, which has no message link).
     """
 
     ego_vel: Array
@@ -75,6 +78,7 @@ class Measurements(NamedTuple):
     nbr_mask: Array
     nbr_index: Array
     offsets: Array
+    messages_ok: Array | None = None
 
 
 class PolicyObservation(NamedTuple):
