@@ -5,7 +5,9 @@ the report (a re-shipped policy needs its own rows only, not the whole matrix ag
         runs/robustness-ppo/robustness.json --out runs/robustness-merged
 
 Every controller of the newer file replaces that controller's rows in the older one; the
-two must cover the same cells at the same episodes and seed (checked). Writes
+two must cover the same cells at the same episodes and seed (checked). With ``--extend``
+the newer file's rows are added instead (a new axis, or a new controller), each (controller,
+cell) at most once and at the older file's episodes and seed (checked). Writes
 ``robustness.json``, ``robustness.md`` (``resform.evaluation.robustness.write_markdown``)
 and the figures into ``--out``.
 """
@@ -25,29 +27,44 @@ def main() -> int:
     ap.add_argument("old", help="the robustness.json to update")
     ap.add_argument("new", help="a robustness.json whose controllers replace the old rows")
     ap.add_argument("--out", required=True, help="output directory")
+    ap.add_argument("--extend", action="store_true",
+                    help="add the newer rows (new cells or controllers) instead of replacing")
     args = ap.parse_args()
     old = json.loads(Path(args.old).read_text())
     new = json.loads(Path(args.new).read_text())
     cell = lambda r: (r["axis"], str(r["value"]), r["episodes"], r["seed"])  # noqa: E731
     replaced = sorted({r["controller"] for r in new})
     cells = {cell(r) for r in old}
-    for c in replaced:
-        got = {cell(r) for r in new if r["controller"] == c}
-        if got != cells:
-            raise SystemExit(f"{args.new}: {c} covers {len(got)} cells, not the "
-                             f"{len(cells)} of {args.old} (same episodes and seed)")
+    if args.extend:
+        runs = {(r["episodes"], r["seed"]) for r in old + new}
+        seen = {(r["controller"], cell(r)) for r in old}
+        twice = [k for k in ((r["controller"], cell(r)) for r in new) if k in seen]
+        if len(runs) != 1 or twice:
+            raise SystemExit(f"{args.new}: --extend needs one episodes/seed for both files "
+                             f"(got {sorted(runs)}) and no row already in {args.old} "
+                             f"({twice[:3]})")
+    else:
+        for c in replaced:
+            got = {cell(r) for r in new if r["controller"] == c}
+            if got != cells:
+                raise SystemExit(f"{args.new}: {c} covers {len(got)} cells, not the "
+                                 f"{len(cells)} of {args.old} (same episodes and seed)")
     controllers = list(dict.fromkeys(r["controller"] for r in old))
     controllers += [c for c in replaced if c not in controllers]
-    rows = [r for r in old if r["controller"] not in replaced] + new
-    rows.sort(key=lambda r: controllers.index(r["controller"]))
+    keep = old if args.extend else [r for r in old if r["controller"] not in replaced]
+    rows = keep + new
+    axes = list(dict.fromkeys(r["axis"] for r in old + new))
+    rows.sort(key=lambda r: (controllers.index(r["controller"]), axes.index(r["axis"])))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "robustness.json").write_text(json.dumps(rows, indent=1))
-    header = (f"# Robustness matrix\n\n{args.old} with the rows of {', '.join(replaced)} "
+    how = "and the rows" if args.extend else "with the rows"
+    header = (f"# Robustness matrix\n\n{args.old} {how} of {', '.join(replaced)} "
               f"from {args.new} (scripts/robustness_merge.py, commit {git_commit()}).")
     write_markdown(rows, controllers, out, header)
     write_figures(rows, controllers, out)
-    print(f"{len(rows)} rows ({', '.join(replaced)} replaced) -> {out}")
+    print(f"{len(rows)} rows ({', '.join(replaced)} {'added' if args.extend else 'replaced'})"
+          f" -> {out}")
     return 0
 
 
