@@ -194,8 +194,8 @@ def _chain(link_up, messages_ok=None):
 def test_relay_carries_the_leader_estimate_hop_by_hop():
     """Known answer: F1 linked, F2 and F3 jammed with nothing remembered. One round gives F2
     the exact p_2 - p_1 through F1; F3, two hops away, needs a second round."""
-    from resform.control.classical import relay
     from resform.simulation import memory
+    from resform.simulation.memory import relay
 
     meas, truth = _chain([True, False, False])
     mem0 = memory.update(None, meas, 0.02)
@@ -212,8 +212,8 @@ def test_relay_carries_the_leader_estimate_hop_by_hop():
 
 
 def test_relay_needs_messages_and_prefers_the_freshest_estimate():
-    from resform.control.classical import relay
     from resform.simulation import memory
+    from resform.simulation.memory import relay
 
     meas, truth = _chain([True, False, False], messages_ok=[True, False, True])
     mem, _ = relay(memory.update(None, meas, 0.02), meas)
@@ -258,3 +258,22 @@ def test_relay_displacement_without_messages_is_pred_displacement():
     ef = {c: run_episodes(circle, CLASSICAL[c](circle), c, 4, seed=3).summary()["formation_error"]
           for c in ("relay-displacement", "pred-displacement")}
     assert ef["relay-displacement"] < 0.025 < ef["pred-displacement"], ef
+
+
+def test_relay_gives_the_same_values_on_numpy():
+    """The flight runtime runs the relay on NumPy: same estimates as on torch."""
+    import numpy as np
+
+    from resform.simulation import memory
+
+    meas, _ = _chain([True, False, False], messages_ok=[True, True, True])
+    mem = memory.update(None, meas, 0.02)
+    mem = mem._replace(age=torch.tensor([[0.0, 0.7, 0.2]]), known=torch.ones_like(mem.known))
+    as_np = lambda t: t._replace(**{k: v.numpy() for k, v in t._asdict().items()  # noqa: E731
+                                    if isinstance(v, torch.Tensor)})
+    got_t, acc_t = memory.relay(mem, meas)
+    got_n, acc_n = memory.relay(as_np(mem), as_np(meas))
+    for a, b in zip(got_t, got_n, strict=True):
+        assert isinstance(b, np.ndarray)
+        np.testing.assert_allclose(b, a.numpy(), atol=1e-6)
+    np.testing.assert_allclose(acc_n, acc_t.numpy(), atol=1e-6)

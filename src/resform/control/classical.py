@@ -25,7 +25,6 @@ Gains: k_p = 6.0, k_v = 0.5 (the paper's).
 
 from __future__ import annotations
 
-import math
 from abc import ABC, abstractmethod
 from typing import Any
 
@@ -216,80 +215,13 @@ class PredictiveDisplacementController(AccelerationController):
                            self.displacement_law(meas), law)
 
 
-#: Message rounds per control step of ``relay-displacement``: a leader estimate travels at
-#: most this many hops per decision (the swarms tested are at most five hops deep).
-RELAY_HOPS = 3
-#: Seconds added to an estimate's age per hop, so that of two equally fresh estimates the
-#: nearer source wins (each hop adds a relative-position measurement's noise).
-HOP_AGE = 1e-3
-
-
-def _gather_followers(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """``x[b, idx[b, ...]]``: per-follower values ``[B, F, *]`` at follower indices ``idx``
-    ``[B, F, M]`` (or ``[B, F]``) -> ``[B, F, M, *]`` (or ``[B, F, *]``)."""
-    B = x.shape[0]
-    flat = idx.reshape(B, -1)
-    tail = x.shape[2:]
-    picked = torch.gather(x, 1, flat.reshape(B, -1, *([1] * len(tail))).expand(B, -1, *tail))
-    return picked.reshape(*idx.shape, *tail)
-
-
-def relay(mem: memory.LeaderMemory, meas: Measurements,
-          hops: int = RELAY_HOPS) -> tuple[memory.LeaderMemory, torch.Tensor]:
-    """Leader estimates passed between followers (multi-hop, no learning).
-
-    Every follower j sends what it knows of the leader (``r_j = p_j - p_1``, ``v_1``, its
-    acceleration and turn rate) and how old it is. A follower i that senses j (j is in its
-    neighbour buffer) can turn it into its own, ``r_i = r_j - (p_j - p_i)``, exact up to the
-    sensing, when both their messages get through (``meas.messages_ok``). Per round it keeps
-    the freshest of its own and its neighbours' estimates (age plus ``HOP_AGE`` per hop);
-    ``hops`` rounds let an estimate travel that many hops. A follower that senses the leader
-    itself has the exact relative position and velocity by sensing alone (age 0; the turn
-    rate stays its own). Linked followers keep their link sample (age 0, the freshest there
-    is). The leader acceleration sent is the link's where linked, else the remembered
-    turn's centripetal one (:func:`memory.centripetal`).
-
-    Shapes: ``mem`` fields ``[B, F, 3]`` / ``[B, F]``; returns the relayed memory and the
-    leader acceleration to fly on ``[B, F, 3]``.
-    """
-    B, F, M = meas.nbr_mask.shape
-    ok = (meas.messages_ok if meas.messages_ok is not None
-          else torch.ones_like(meas.link_up))
-    lead = meas.nbr_mask & (meas.nbr_index == 0)  # [B, F, M]
-    l3 = lead.unsqueeze(-1).to(meas.nbr_rel.dtype)
-    senses = lead.any(dim=-1) & ~meas.link_up
-    s3 = senses.unsqueeze(-1)
-    mem = mem._replace(rel=torch.where(s3, -(l3 * meas.nbr_rel).sum(2), mem.rel),
-                       vel=torch.where(s3, (l3 * meas.nbr_vel).sum(2), mem.vel),
-                       age=torch.where(senses, torch.zeros_like(mem.age), mem.age),
-                       known=mem.known | senses)
-    acc = torch.where(meas.link_up.unsqueeze(-1), meas.leader_acc, memory.centripetal(mem))
-    j = (meas.nbr_index - 1).clamp_min(0)  # the neighbour's follower index
-    talk = meas.nbr_mask & (meas.nbr_index > 0) & ok.unsqueeze(-1) & _gather_followers(ok, j)
-    inf = torch.full_like(mem.age, math.inf)
-    for _ in range(hops):
-        age_j = torch.where(talk & _gather_followers(mem.known, j),
-                            _gather_followers(mem.age, j) + HOP_AGE, inf.unsqueeze(-1))
-        best_age, best = age_j.min(dim=-1)  # [B, F]
-        take = best_age < torch.where(mem.known, mem.age, inf)
-        src = j.gather(-1, best.unsqueeze(-1)).squeeze(-1)  # [B, F]
-        rel_ij = meas.nbr_rel.gather(2, best[..., None, None].expand(B, F, 1, 3)).squeeze(2)
-        t3 = take.unsqueeze(-1)
-        acc = torch.where(t3, _gather_followers(acc, src), acc)
-        mem = mem._replace(
-            rel=torch.where(t3, _gather_followers(mem.rel, src) - rel_ij, mem.rel),
-            vel=torch.where(t3, _gather_followers(mem.vel, src), mem.vel),
-            omega=torch.where(t3, _gather_followers(mem.omega, src), mem.omega),
-            age=torch.where(take, best_age, mem.age), known=mem.known | take)
-    return mem, acc
-
-
 class RelayDisplacementController(PredictiveDisplacementController):
-    """``pred-displacement`` with leader estimates relayed between followers (:func:`relay`).
+    """``pred-displacement`` with leader estimates relayed between followers
+    (:func:`resform.simulation.memory.relay`).
 
     Linked: exactly :class:`DisplacementController`. Jammed: the law on the freshest leader
     estimate among its own dead-reckoned memory, a sensed leader, and what its sensed
-    neighbours send over the inter-follower messages, up to ``RELAY_HOPS`` hops away. With no
+    neighbours send over the inter-follower messages, up to ``memory.RELAY_HOPS`` hops away. With no
     message getting through (an attacker with ``jam_messages``, or no neighbour) it is
     exactly ``pred-displacement``. Needs the message link the jammer may cut; neighbour
     sensing itself is never jammed.
@@ -298,7 +230,7 @@ class RelayDisplacementController(PredictiveDisplacementController):
     name = "relay-displacement"
 
     def acceleration(self, meas: Measurements) -> torch.Tensor:
-        self.memory, acc = relay(memory.update(self.memory, meas, self.dt), meas)
+        self.memory, acc = memory.relay(memory.update(self.memory, meas, self.dt), meas)
         return self.law_on_memory(meas, self.memory, acc)
 
 

@@ -25,6 +25,7 @@ Shapes (B environments, F followers): ``rel``, ``vel``, ``omega``, ``ego_vel``
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
 from array_api_compat import array_namespace, device
@@ -137,3 +138,76 @@ def with_memory(self_obs: Array, mem: LeaderMemory, offsets: Array) -> Array:
     """o1 ``[B, F, 10]`` with the memory columns appended: ``[B, F, 17]``."""
     xp = array_namespace(self_obs)
     return xp.concat([self_obs, columns(mem, offsets)], axis=-1)
+
+
+#: Message rounds per control step of :func:`relay`: a leader estimate travels at most this
+#: many hops per decision (the swarms tested are at most five hops deep).
+RELAY_HOPS = 3
+#: Seconds added to an estimate's age per hop, so that of two equally fresh estimates the
+#: nearer source wins (each hop adds a relative-position measurement's noise).
+HOP_AGE = 1e-3
+
+
+def _at_followers(x: Array, idx: Array) -> Array:
+    """Per-follower values ``x`` ``[B, F]`` or ``[B, F, 3]`` at follower indices ``idx``
+    ``[B, F, M]`` or ``[B, F]``: shape ``idx.shape`` (+ ``[3]``)."""
+    xp = array_namespace(x)
+    B = x.shape[0]
+    flat = xp.reshape(idx, (B, -1))
+    if x.ndim == 3:
+        flat = xp.broadcast_to(flat[..., None], (*flat.shape, x.shape[2]))
+    got = xp.take_along_axis(x, flat, axis=1)
+    return xp.reshape(got, (*idx.shape, *x.shape[2:]))
+
+
+def relay(mem: LeaderMemory, meas: Measurements,
+          hops: int = RELAY_HOPS) -> tuple[LeaderMemory, Array]:
+    """Leader estimates passed between followers over their messages (multi-hop).
+
+    Every follower j sends what it knows of the leader (``r_j = p_j - p_1``, ``v_1``, its
+    acceleration and turn rate) and how old it is. A follower i that senses j (j is in its
+    neighbour buffer) can turn it into its own, ``r_i = r_j - (p_j - p_i)``, exact up to the
+    sensing, when both their messages get through (``meas.messages_ok``; ``None``: all do).
+    Per round it keeps the freshest of its own and its neighbours' estimates (age plus
+    ``HOP_AGE`` per hop); ``hops`` rounds let an estimate travel that many hops. A follower
+    that senses the leader itself has the exact relative position and velocity by sensing
+    alone (age 0; the turn rate stays its own). Linked followers keep their link sample
+    (age 0, the freshest there is). The leader acceleration sent is the link's where linked,
+    else the remembered turn's centripetal one (:func:`centripetal`). Array API: the
+    simulator's controllers and trainer run it on torch, the flight runtime on NumPy.
+
+    Shapes: ``mem`` fields ``[B, F, 3]`` / ``[B, F]``; returns the relayed memory and the
+    leader acceleration to fly on ``[B, F, 3]``.
+    """
+    xp = array_namespace(mem.rel)
+    B, F, M = meas.nbr_mask.shape
+    ok = meas.messages_ok if meas.messages_ok is not None else xp.ones_like(meas.link_up)
+    lead = meas.nbr_mask & (meas.nbr_index == 0)  # [B, F, M]
+    l3 = xp.astype(lead[..., None], mem.rel.dtype)
+    senses = xp.any(lead, axis=-1) & ~meas.link_up
+    s3 = senses[..., None]
+    mem = mem._replace(rel=xp.where(s3, -xp.sum(l3 * meas.nbr_rel, axis=2), mem.rel),
+                       vel=xp.where(s3, xp.sum(l3 * meas.nbr_vel, axis=2), mem.vel),
+                       age=xp.where(senses, xp.zeros_like(mem.age), mem.age),
+                       known=mem.known | senses)
+    acc = xp.where(meas.link_up[..., None], meas.leader_acc, centripetal(mem))
+    j = xp.clip(meas.nbr_index - 1, min=0)  # the neighbour's follower index
+    talk = meas.nbr_mask & (meas.nbr_index > 0) & ok[..., None] & _at_followers(ok, j)
+    inf = xp.full_like(mem.age, math.inf)
+    for _ in range(hops):
+        age_j = xp.where(talk & _at_followers(mem.known, j), _at_followers(mem.age, j) + HOP_AGE,
+                         inf[..., None])
+        best = xp.argmin(age_j, axis=-1)[..., None]  # [B, F, 1]
+        best_age = xp.take_along_axis(age_j, best, axis=-1)[..., 0]
+        take = best_age < xp.where(mem.known, mem.age, inf)
+        src = xp.take_along_axis(j, best, axis=-1)[..., 0]  # [B, F]
+        slot = xp.broadcast_to(best[..., None], (B, F, 1, 3))
+        rel_ij = xp.take_along_axis(meas.nbr_rel, slot, axis=2)[:, :, 0, :]
+        t3 = take[..., None]
+        acc = xp.where(t3, _at_followers(acc, src), acc)
+        mem = mem._replace(
+            rel=xp.where(t3, _at_followers(mem.rel, src) - rel_ij, mem.rel),
+            vel=xp.where(t3, _at_followers(mem.vel, src), mem.vel),
+            omega=xp.where(t3, _at_followers(mem.omega, src), mem.omega),
+            age=xp.where(take, best_age, mem.age), known=mem.known | take)
+    return mem, acc
