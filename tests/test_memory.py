@@ -167,6 +167,9 @@ def test_memory_gate_needs_memory_and_the_estimate_head():
     with pytest.raises(ValueError, match="memory_fuse"):
         PPOConfig(memory_fuse="gate", memory=True)
     PPOConfig(memory_fuse="gate", memory=True, fuse="estimate")
+    with pytest.raises(ValueError, match="memory_source"):
+        PPOConfig(memory_source="relay")
+    PPOConfig(memory_source="relay", memory=True)
 
 
 TINY = """
@@ -204,7 +207,9 @@ def _cfg(scenario: str, steps: int, **extra):
 
 
 @pytest.mark.parametrize("extra", [{}, {"fuse": "estimate", "aux_coef": 1.0},
-                                   {"fuse": "estimate", "aux_coef": 1.0, "memory_fuse": "gate"}])
+                                   {"fuse": "estimate", "aux_coef": 1.0, "memory_fuse": "gate"},
+                                   {"fuse": "estimate", "aux_coef": 1.0, "memory_fuse": "gate",
+                                    "memory_source": "relay"}])
 def test_exact_resume_with_memory(tiny, tmp_path, extra):
     """The memory is part of the rollout state: a run stopped and resumed equals the
     uninterrupted one to the bit (episodes end inside the run: 20 steps, staggered)."""
@@ -263,9 +268,10 @@ def test_trainer_memory_matches_a_fresh_replay_of_its_measurements(tiny):
         assert torch.equal(a, b)
 
 
-@pytest.mark.parametrize("memory_fuse", ["trunk", "gate"])
+@pytest.mark.parametrize("memory_fuse,source", [("trunk", "own"), ("gate", "own"),
+                                               ("gate", "relay")])
 def test_memory_policy_exports_and_the_flight_runtime_carries_its_memory(tiny, tmp_path,
-                                                                           memory_fuse):
+                                                                           memory_fuse, source):
     """A memory policy exports with a 17-column o1; onnxruntime matches torch on it; the
     flight runtime appends the memory columns it carries tick to tick, which grow in age
     while a follower is jammed and equal the link fields while it is linked."""
@@ -278,13 +284,14 @@ def test_memory_policy_exports_and_the_flight_runtime_carries_its_memory(tiny, t
     from resform.learning.ppo import train_ppo
 
     run = tmp_path / "run"
-    train_ppo(_cfg(tiny, 96, fuse="estimate", aux_coef=1.0, memory_fuse=memory_fuse), run,
-              progress=False)
+    train_ppo(_cfg(tiny, 96, fuse="estimate", aux_coef=1.0, memory_fuse=memory_fuse,
+                   memory_source=source), run, progress=False)
     onnx_path = export_onnx(run, tmp_path / "p.onnx")
     assert onnx_metadata(onnx_path)["memory"] == "1"
     assert onnx_metadata(onnx_path)["memory_fuse"] == memory_fuse
+    assert onnx_metadata(onnx_path)["memory_source"] == source
     pol = OnnxPolicy(onnx_path)
-    assert pol.memory and pol.self_dim == 17
+    assert pol.memory and pol.self_dim == 17 and pol.memory_source == source
     actor, _ = load_actor(run)
     x = torch.randn(5, 17)
     x[:, 9] = (x[:, 9] > 0).float()
@@ -308,11 +315,21 @@ def test_memory_policy_exports_and_the_flight_runtime_carries_its_memory(tiny, t
     assert (out.self_obs[:, 16] == 0).all()
     ctl.att_targets[:] = True  # now every follower is jammed, wherever the jammer is
     ctl.att_range[:] = 1e3
+    if source == "relay":
+        ctl.att_targets[:, 0] = False  # ... but F1, whose fresh sample the others relay
     for _ in range(3):
         pos = pos + vel * ctl.dt
         out = ctl.step(pos, vel, np.ones(n, bool), pos[0], vel[0], z)
-    assert out.attacked.all() and (out.self_obs[:, 3:10] == 0).all()
-    np.testing.assert_allclose(out.self_obs[:, 16], 3 * ctl.dt / (3 * ctl.dt + memory.AGE_SCALE),
-                               rtol=1e-5)
+    if source == "relay":
+        assert out.attacked[1:].all() and not out.attacked[0]
+        assert (out.self_obs[1:, 3:10] == 0).all()
+        # hops of 1 ms (0 for F2, which senses the leader 0.8 m away), not the 60 ms since
+        # the jamming began
+        age = out.self_obs[1:, 16]
+        assert (age < 1e-3).all() and (age > 0).any() and age[0] == 0
+    else:
+        assert out.attacked.all() and (out.self_obs[:, 3:10] == 0).all()
+        np.testing.assert_allclose(out.self_obs[:, 16],
+                                   3 * ctl.dt / (3 * ctl.dt + memory.AGE_SCALE), rtol=1e-5)
     np.testing.assert_allclose(out.self_obs[:, 13:16], np.tile([0.5, 0.0, 0.0], (n - 1, 1)),
                                atol=1e-6)

@@ -68,6 +68,7 @@ def export_onnx(policy: str | Path, out: str | Path, opset: int = 18) -> Path:
     info = {"encoder": meta["encoder"], "n_max": str(n_max), "algo": meta.get("algo", ""),
             "decision_period": meta.get("decision_period", "1"),
             "memory": meta.get("memory", "0"), "memory_fuse": meta.get("memory_fuse", "trunk"),
+            "memory_source": meta.get("memory_source", "own"),
             "v_max": meta.get("v_max", str(dyn.v_max)),
             "yaw_rate_max": meta.get("yaw_rate_max", str(dyn.yaw_rate_max)),
             "layout": LAYOUT_VERSION, "source": str(policy),

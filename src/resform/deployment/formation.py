@@ -280,7 +280,8 @@ class FormationController:
         obs = policy_observation(meas, dual_mode=self.cfg.policy.dual_mode)
         self_obs = obs.self_obs
         if getattr(self.policy, "memory", False):
-            self.memory = leader_memory.update(self.memory, meas, self.dt)
+            self.memory = leader_memory.remember(self.memory, meas, self.dt,
+                                                 getattr(self.policy, "memory_source", "own"))
             self_obs = leader_memory.with_memory(self_obs, self.memory, meas.offsets)
         self_obs = self_obs[0]
         self._nbr[:, :self.n_meas] = obs.nbr_obs[0]

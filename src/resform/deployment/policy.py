@@ -101,6 +101,8 @@ class OnnxPolicy:
         self.decision_period = int(self.metadata.get("decision_period", "1"))
         # leader memory: the runtime appends its columns to o1 (resform.simulation.memory)
         self.memory = self.metadata.get("memory", "0") == "1"
+        # "relay": the memory takes the neighbours' relayed estimates (memory.relay)
+        self.memory_source = self.metadata.get("memory_source", "own")
         dim = inputs["self_obs"].shape[-1]
         self.self_dim = dim if isinstance(dim, int) else (17 if self.memory else 10)
         self.output = self.session.get_outputs()[0].name

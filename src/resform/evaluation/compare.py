@@ -13,7 +13,9 @@ The protocol, all of it here:
    ``gat-memory`` on the randomised pool ``train-dr``, ``gat-residual-dr`` ``gat-residual``
    with the memory on it, ``gat-dr-linear`` ``gat-dr`` with the linear error reward, and
    ``gat-gate-tilt30`` / ``gat-gate-dr`` ``gat-memory-tilt30`` / ``gat-dr`` with the gated
-   memory (``PPOConfig.memory_fuse = "gate"``).
+   memory (``PPOConfig.memory_fuse = "gate"``), ``gat-relay-tilt30`` / ``gat-relay-dr`` the
+   same with the memory filled by the neighbours' relayed estimates
+   (``PPOConfig.memory_source = "relay"``).
    Beside them, rows that use no reinforcement learning: ``est-<encoder>`` (the
    displacement law on a link estimator fitted by regression,
    ``resform.learning.estimator``, one fit per seed, its one recipe untuned) and the
@@ -124,6 +126,15 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "gat-gate-dr": {"algo": "ppo", "encoder": "gat", "fuse": "estimate", "aux_coef": 1.0,
                     "memory": True, "memory_fuse": "gate", "scenario": "train-dr",
                     "sim": "eager"},
+    # issue 14's multi-hop for the learner: the gated memory filled by the relay of
+    # relay-displacement (PPOConfig.memory_source = "relay"); each differs from its gated
+    # partner in the memory's source only
+    "gat-relay-tilt30": {"algo": "ppo", "encoder": "gat", "fuse": "estimate",
+                         "aux_coef": 1.0, "memory": True, "memory_fuse": "gate",
+                         "memory_source": "relay"},
+    "gat-relay-dr": {"algo": "ppo", "encoder": "gat", "fuse": "estimate", "aux_coef": 1.0,
+                     "memory": True, "memory_fuse": "gate", "memory_source": "relay",
+                     "scenario": "train-dr", "sim": "eager"},
 }
 #: The displacement law on a link estimator fitted by regression, one per encoder.
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",

@@ -129,6 +129,11 @@ class PPOConfig(_Config):
                       "dead-reckoning of the last leader-link sample and its age (7 columns, "
                       "resform.simulation.memory), so a follower jammed with no neighbour "
                       "still has an estimate of the leader")
+    memory_source: Literal["own", "relay"] = _f(
+        "own", "what the leader memory holds (with memory = true): own (the follower's last "
+        "link sample, dead-reckoned) | relay (ours, issue 14's multi-hop): the freshest of "
+        "that and the estimates its sensed neighbours send over the inter-follower messages, "
+        "3 hops per step (resform.simulation.memory.relay, as relay-displacement)")
     memory_fuse: Literal["trunk", "gate"] = _f(
         "trunk", "how the leader memory enters the actor (with memory = true): trunk (the "
         "trunk and the link readout both see its 7 columns) | gate (needs fuse = estimate; "
@@ -158,6 +163,9 @@ class PPOConfig(_Config):
         if self.aux_coef > 0 and self.fuse != "estimate":
             raise ValueError("config field 'aux_coef': > 0 trains the link readout, which "
                              f"needs fuse = 'estimate' (fuse is {self.fuse!r})")
+        if self.memory_source == "relay" and not self.memory:
+            raise ValueError("config field 'memory_source': 'relay' fills the leader memory, "
+                             "so it needs memory = true")
         if self.memory_fuse == "gate" and not (self.memory and self.fuse == "estimate"):
             raise ValueError("config field 'memory_fuse': 'gate' blends the leader memory "
                              "into the link estimate, so it needs memory = true and fuse = "

@@ -98,12 +98,14 @@ class PolicyController:
 
     An actor with leader memory (``actor.net.memory``) gets o1 with the memory's columns
     (:mod:`resform.simulation.memory`), which this controller carries per (environment,
-    follower): updated at every call (one simulator step ``dt``), emptied by :meth:`reset`,
-    as the trainer does.
+    follower): updated at every call (one simulator step ``dt``; ``memory_source`` as the
+    policy was trained, ``"relay"`` adding the neighbours' relayed estimates), emptied by
+    :meth:`reset`, as the trainer does.
     """
 
     def __init__(self, actor: Actor, name: str = "policy", decision_period: int = 1,
-                 n_max: int | None = None, dt: float | None = None) -> None:
+                 n_max: int | None = None, dt: float | None = None,
+                 memory_source: str = "own") -> None:
         self.actor = actor
         self.name = name
         self.decision_period = max(1, int(decision_period))
@@ -113,6 +115,7 @@ class PolicyController:
             raise ValueError("PolicyController: a policy with leader memory needs the "
                              "control step dt")
         self.dt = dt
+        self.memory_source = memory_source
         self.reset()
 
     def reset(self) -> None:
@@ -126,7 +129,8 @@ class PolicyController:
         (any M) -> action ``[B, F, 4]``."""
         self_obs = obs.self_obs
         if self.uses_memory:
-            self.memory = leader_memory.update(self.memory, meas, self.dt)
+            self.memory = leader_memory.remember(self.memory, meas, self.dt,
+                                                 self.memory_source)
             self_obs = leader_memory.with_memory(self_obs, self.memory, meas.offsets)
         if self._held is None or self._calls % self.decision_period == 0:
             nbr, mask = obs.nbr_obs, obs.nbr_mask
@@ -145,4 +149,5 @@ def load_policy_controller(name: str, scenario: Scenario,
     at every call) and is kept for the callers."""
     actor, meta = load_actor(policy_dir if policy_dir is not None else name)
     return PolicyController(actor, name, int(meta.get("decision_period", "1")),
-                            n_max=int(meta["n_max"]), dt=scenario.dt)
+                            n_max=int(meta["n_max"]), dt=scenario.dt,
+                            memory_source=meta.get("memory_source", "own"))

@@ -333,12 +333,12 @@ class Trainer:
         measurements; the others keep theirs untouched."""
         if not self.cfg.memory:
             return
-        dt = self.params.scenario.dt
+        dt, src = self.params.scenario.dt, self.cfg.memory_source
         if fresh is None:
-            self.memory = leader_memory.update(self.memory, self.out.meas, dt)
+            self.memory = leader_memory.remember(self.memory, self.out.meas, dt, src)
             return
         assert self.memory is not None
-        new = leader_memory.update(None, self.out.meas, dt)
+        new = leader_memory.remember(None, self.out.meas, dt, src)
         self.memory = leader_memory.select_rows(fresh, new, self.memory)
 
     def _obs(self) -> PolicyObservation:
@@ -531,7 +531,7 @@ class Trainer:
         return {"algo": "ppo", "encoder": self.cfg.encoder,
                 "n_max": str(self.n_max), "hidden": str(self.cfg.hidden),
                 "fuse": self.cfg.fuse, "memory": str(int(self.cfg.memory)),
-                "memory_fuse": self.cfg.memory_fuse,
+                "memory_fuse": self.cfg.memory_fuse, "memory_source": self.cfg.memory_source,
                 "residual": str(self.cfg.residual),
                 "decision_period": str(self.cfg.decision_period),
                 "normalize": str(int(self.cfg.normalize)),

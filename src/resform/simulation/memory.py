@@ -211,3 +211,17 @@ def relay(mem: LeaderMemory, meas: Measurements,
             omega=xp.where(t3, _at_followers(mem.omega, src), mem.omega),
             age=xp.where(take, best_age, mem.age), known=mem.known | take)
     return mem, acc
+
+
+#: Where a learned policy's memory columns come from (``PPOConfig.memory_source``).
+MEMORY_SOURCES = ("own", "relay")
+
+
+def remember(mem: LeaderMemory | None, meas: Measurements, dt: float,
+             source: str = "own") -> LeaderMemory:
+    """One step of a learned policy's memory: :func:`update`, then with ``source =
+    "relay"`` the neighbours' relayed estimates (:func:`relay`)."""
+    if source not in MEMORY_SOURCES:
+        raise ValueError(f"memory source must be one of {MEMORY_SOURCES}, not {source!r}")
+    mem = update(mem, meas, dt)
+    return relay(mem, meas)[0] if source == "relay" else mem
