@@ -649,7 +649,7 @@ def _fake_cli_config(tmp_path: Path, policy: str, first_ip: int) -> Path:
     return cfg_path
 
 
-@pytest.mark.parametrize("name", ["gat", "gat-dr"])
+@pytest.mark.parametrize("name", ["gat", "gat-dr", "gat-relay"])
 def test_fly_without_torch(tmp_path: Path, name: str) -> None:
     """``resform fly`` with a shipped policy (its shipped ``policy.onnx``; ``gat-dr``
     carries its leader memory per drone) in a process where ``import torch`` fails:

@@ -17,8 +17,9 @@ from resform.simulation.scenario import Scenario
 
 CLASSICAL_NAMES = ("distance", "displacement", "angle")
 LEARNED_NAMES = ("ppo", "sac", "gat")
-#: Shipped learned controllers beyond the paper's table: issue 14's general policy.
-GENERAL_NAMES = ("gat-dr",)
+#: Shipped learned controllers beyond the paper's table: issue 14's general policy, and the
+#: GAT whose leader memory is relayed between followers (``gat-relay-tilt30``'s pick).
+GENERAL_NAMES = ("gat-dr", "gat-relay")
 #: Learning-free controllers beyond the paper's three (not in its table; ``--controllers``).
 EXTRA_CLASSICAL = ("nbr-displacement", "pred-displacement", "relay-displacement")
 #: The displacement law on a learned link estimator (resform.learning.estimator).
@@ -29,7 +30,8 @@ DISPLAY = {"distance": "Distance", "displacement": "Displacement", "angle": "Ang
            "nbr-displacement": "Nbr-displacement", "pred-displacement": "Pred-displacement",
            "relay-displacement": "Relay-displacement",
            "est-displacement": "Est-displacement",
-           "ppo": "PPO", "sac": "SAC", "gat": "GAT", "gat-dr": "GAT-DR", "policy": "Policy"}
+           "ppo": "PPO", "sac": "SAC", "gat": "GAT", "gat-dr": "GAT-DR",
+           "gat-relay": "GAT-relay", "policy": "Policy"}
 
 
 class UnknownControllerError(ValueError):

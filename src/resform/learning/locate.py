@@ -13,7 +13,7 @@ from importlib import resources
 from pathlib import Path
 
 #: The paper's three learned columns, then issue 14's general policy (trained on train-dr).
-SHIPPED = ("gat", "ppo", "sac", "gat-dr")
+SHIPPED = ("gat", "ppo", "sac", "gat-dr", "gat-relay")
 
 
 class CheckpointError(RuntimeError):
