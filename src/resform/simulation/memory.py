@@ -181,6 +181,8 @@ def relay(mem: LeaderMemory, meas: Measurements,
     """
     xp = array_namespace(mem.rel)
     B, F, M = meas.nbr_mask.shape
+    if not bool(xp.any(~meas.link_up)):  # everyone linked: nothing to relay (flight's fast path)
+        return mem, meas.leader_acc
     ok = meas.messages_ok if meas.messages_ok is not None else xp.ones_like(meas.link_up)
     lead = meas.nbr_mask & (meas.nbr_index == 0)  # [B, F, M]
     l3 = xp.astype(lead[..., None], mem.rel.dtype)
@@ -200,6 +202,8 @@ def relay(mem: LeaderMemory, meas: Measurements,
         best = xp.argmin(age_j, axis=-1)[..., None]  # [B, F, 1]
         best_age = xp.take_along_axis(age_j, best, axis=-1)[..., 0]
         take = best_age < xp.where(mem.known, mem.age, inf)
+        if not bool(xp.any(take)):  # nothing fresher anywhere: later rounds change nothing
+            break
         src = xp.take_along_axis(j, best, axis=-1)[..., 0]  # [B, F]
         slot = xp.broadcast_to(best[..., None], (B, F, 1, 3))
         rel_ij = xp.take_along_axis(meas.nbr_rel, slot, axis=2)[:, :, 0, :]
