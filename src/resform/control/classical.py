@@ -221,10 +221,11 @@ class RelayDisplacementController(PredictiveDisplacementController):
 
     Linked: exactly :class:`DisplacementController`. Jammed: the law on the freshest leader
     estimate among its own dead-reckoned memory, a sensed leader, and what its sensed
-    neighbours send over the inter-follower messages, up to ``memory.RELAY_HOPS`` hops away. With no
-    message getting through (an attacker with ``jam_messages``, or no neighbour) it is
-    exactly ``pred-displacement``. Needs the message link the jammer may cut; neighbour
-    sensing itself is never jammed.
+    neighbours send over the inter-follower messages, up to ``memory.RELAY_HOPS`` hops
+    away. With no message getting through (an attacker with ``jam_messages``, or no
+    neighbour) it is ``pred-displacement`` but for a leader it senses by range, which it
+    takes as exact. Needs the message link the jammer may cut; neighbour sensing itself is
+    never jammed.
     """
 
     name = "relay-displacement"
