@@ -15,7 +15,9 @@ The protocol, all of it here:
    ``gat-gate-tilt30`` / ``gat-gate-dr`` ``gat-memory-tilt30`` / ``gat-dr`` with the gated
    memory (``PPOConfig.memory_fuse = "gate"``), ``gat-relay-tilt30`` / ``gat-relay-dr`` the
    same with the memory filled by the neighbours' relayed estimates
-   (``PPOConfig.memory_source = "relay"``).
+   (``PPOConfig.memory_source = "relay"``), ``gat-relay-res02-tilt30`` /
+   ``gat-relay-res10-tilt30`` ``gat-relay-tilt30`` through the residual actor with a
+   correction of at most 0.02 / 0.1.
    Beside them, rows that use no reinforcement learning: ``est-<encoder>`` (the
    displacement law on a link estimator fitted by regression,
    ``resform.learning.estimator``, one fit per seed, its one recipe untuned) and the
@@ -135,6 +137,18 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "gat-relay-dr": {"algo": "ppo", "encoder": "gat", "fuse": "estimate", "aux_coef": 1.0,
                      "memory": True, "memory_fuse": "gate", "memory_source": "relay",
                      "scenario": "train-dr", "sim": "eager"},
+    # issue 14's linked precision: gat-relay-tilt30 acting through the residual actor with a
+    # small bound, so that the law on the relayed estimate sets the formation and the net
+    # can bias it by little (a saturated correction d holds a steady slot error of
+    # d v_max / (tau k_p): 0.1 m at d = 0.02, 0.5 m at d = 0.1; both bounds written before
+    # any run, chosen between on the validation set). Each differs from gat-relay-tilt30
+    # in the residual only.
+    "gat-relay-res02-tilt30": {"algo": "ppo", "encoder": "gat", "fuse": "estimate",
+                               "aux_coef": 1.0, "memory": True, "memory_fuse": "gate",
+                               "memory_source": "relay", "residual": 0.02},
+    "gat-relay-res10-tilt30": {"algo": "ppo", "encoder": "gat", "fuse": "estimate",
+                               "aux_coef": 1.0, "memory": True, "memory_fuse": "gate",
+                               "memory_source": "relay", "residual": 0.1},
 }
 #: The displacement law on a link estimator fitted by regression, one per encoder.
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",
