@@ -54,6 +54,25 @@ def test_a_turning_leader_is_carried_exactly_through_a_blackout():
     assert float(cols[0, 0, 6]) == 0.0
 
 
+def test_the_leader_acceleration_is_the_links_then_the_remembered_turns():
+    """Known answer (``leader_acc``): the link's acceleration while linked; through a 5 s
+    blackout on the circle, the remembered turn's centripetal acceleration, which is the
+    true one there; the columns come after the memory's seven."""
+    linked = _circle_sample(0.0, True)
+    mem = memory.update(None, linked, DT)
+    np.testing.assert_array_equal(memory.acceleration(mem, linked), linked.leader_acc)
+    for k in range(1, 251):
+        jammed = _circle_sample(k * DT, False)
+        mem = memory.update(mem, jammed, DT)
+    acc = memory.acceleration(mem, jammed)
+    np.testing.assert_allclose(acc, _circle_sample(250 * DT, True).leader_acc, atol=1e-4)
+    assert float(np.abs(jammed.leader_acc).max()) == 0.0  # the link gave nothing
+    obs = memory.with_memory(np.zeros((1, 1, 10), np.float32), mem, jammed.offsets, acc)
+    assert obs.shape == (1, 1, 20)
+    np.testing.assert_array_equal(obs[..., 17:20], acc)
+    np.testing.assert_array_equal(obs[..., 10:17], memory.columns(mem, jammed.offsets))
+
+
 def test_no_sample_yet_is_zero_with_age_feature_one_and_rows_can_be_refreshed():
     jammed = _circle_sample(0.0, False, b=2)
     mem = memory.update(None, jammed, DT)
@@ -170,6 +189,9 @@ def test_memory_gate_needs_memory_and_the_estimate_head():
     with pytest.raises(ValueError, match="memory_source"):
         PPOConfig(memory_source="relay")
     PPOConfig(memory_source="relay", memory=True)
+    with pytest.raises(ValueError, match="leader_acc"):
+        PPOConfig(leader_acc=True)
+    PPOConfig(leader_acc=True, memory=True)
 
 
 TINY = """
@@ -209,7 +231,10 @@ def _cfg(scenario: str, steps: int, **extra):
 @pytest.mark.parametrize("extra", [{}, {"fuse": "estimate", "aux_coef": 1.0},
                                    {"fuse": "estimate", "aux_coef": 1.0, "memory_fuse": "gate"},
                                    {"fuse": "estimate", "aux_coef": 1.0, "memory_fuse": "gate",
-                                    "memory_source": "relay"}])
+                                    "memory_source": "relay"},
+                                   {"fuse": "estimate", "aux_coef": 1.0, "memory_fuse": "gate",
+                                    "memory_source": "relay", "leader_acc": True,
+                                    "residual": 0.1}])
 def test_exact_resume_with_memory(tiny, tmp_path, extra):
     """The memory is part of the rollout state: a run stopped and resumed equals the
     uninterrupted one to the bit (episodes end inside the run: 20 steps, staggered)."""
@@ -268,13 +293,17 @@ def test_trainer_memory_matches_a_fresh_replay_of_its_measurements(tiny):
         assert torch.equal(a, b)
 
 
-@pytest.mark.parametrize("memory_fuse,source", [("trunk", "own"), ("gate", "own"),
-                                               ("gate", "relay")])
+@pytest.mark.parametrize("memory_fuse,source,acc", [("trunk", "own", False),
+                                                   ("gate", "own", False),
+                                                   ("gate", "relay", False),
+                                                   ("gate", "relay", True)])
 def test_memory_policy_exports_and_the_flight_runtime_carries_its_memory(tiny, tmp_path,
-                                                                           memory_fuse, source):
-    """A memory policy exports with a 17-column o1; onnxruntime matches torch on it; the
-    flight runtime appends the memory columns it carries tick to tick, which grow in age
-    while a follower is jammed and equal the link fields while it is linked."""
+                                                                           memory_fuse, source,
+                                                                           acc):
+    """A memory policy exports with a 17-column o1 (20 with ``leader_acc``); onnxruntime
+    matches torch on it; the flight runtime appends the memory columns it carries tick to
+    tick, which grow in age while a follower is jammed and equal the link fields while it
+    is linked, and the leader acceleration after them."""
     pytest.importorskip("onnxruntime")
     from resform.deployment.export import export_onnx, onnx_metadata
     from resform.deployment.flight_config import load_flight_config
@@ -284,16 +313,21 @@ def test_memory_policy_exports_and_the_flight_runtime_carries_its_memory(tiny, t
     from resform.learning.ppo import train_ppo
 
     run = tmp_path / "run"
+    extra = {"leader_acc": True, "residual": 0.1} if acc else {}
+    dim = 20 if acc else 17
     train_ppo(_cfg(tiny, 96, fuse="estimate", aux_coef=1.0, memory_fuse=memory_fuse,
-                   memory_source=source), run, progress=False)
+                   memory_source=source, **extra), run, progress=False)
     onnx_path = export_onnx(run, tmp_path / "p.onnx")
     assert onnx_metadata(onnx_path)["memory"] == "1"
     assert onnx_metadata(onnx_path)["memory_fuse"] == memory_fuse
     assert onnx_metadata(onnx_path)["memory_source"] == source
     pol = OnnxPolicy(onnx_path)
-    assert pol.memory and pol.self_dim == 17 and pol.memory_source == source
+    assert onnx_metadata(onnx_path)["leader_acc"] == str(int(acc))
+    assert pol.memory and pol.self_dim == dim and pol.memory_source == source
+    assert pol.leader_acc == acc
     actor, _ = load_actor(run)
-    x = torch.randn(5, 17)
+    assert actor.net.leader_acc == acc and actor.residual == (0.1 if acc else 0.0)
+    x = torch.randn(5, dim)
     x[:, 9] = (x[:, 9] > 0).float()
     x[:, 16] = torch.rand(5)
     nbr, mask = torch.randn(5, pol.n_max, 6), torch.rand(5, pol.n_max) > 0.5
@@ -309,8 +343,11 @@ def test_memory_policy_exports_and_the_flight_runtime_carries_its_memory(tiny, t
     vel = np.tile([0.5, 0.0, 0.0], (n, 1))
     z = np.zeros(3)
     ctl.att_targets[:] = False  # linked first
-    out = ctl.step(pos, vel, np.ones(n, bool), pos[0], vel[0], z)
-    assert out.self_obs.shape == (n - 1, 17)
+    a1 = np.array([0.3, 0.0, 0.0])  # along the velocity: no turn, the memory goes straight
+    out = ctl.step(pos, vel, np.ones(n, bool), pos[0], vel[0], a1)
+    assert out.self_obs.shape == (n - 1, dim)
+    if acc:  # the link's leader acceleration, linked
+        np.testing.assert_allclose(out.self_obs[:, 17:20], np.tile(a1, (n - 1, 1)), atol=1e-6)
     np.testing.assert_allclose(out.self_obs[:, 10:16], out.self_obs[:, 3:9], atol=1e-6)
     assert (out.self_obs[:, 16] == 0).all()
     ctl.att_targets[:] = True  # now every follower is jammed, wherever the jammer is

@@ -39,6 +39,33 @@ def test_with_no_correction_a_linked_follower_commands_the_displacement_law():
     torch.testing.assert_close(got, DisplacementController(scen)(meas))
 
 
+def test_with_the_leader_acceleration_the_law_is_the_classical_one_exactly():
+    """Known answer (``leader_acc``): the trunk's output zeroed, a linked follower's action
+    is the classical displacement controller's on the true measurements, its leader
+    acceleration feed-forward included; without the columns it is not (the circle turns)."""
+    from resform.simulation import memory
+
+    scen = load_scenario("circle-no-attack")
+    params = SimParams.from_scenario(scen)
+    out = reset(params, 4, torch.Generator().manual_seed(0))
+    meas = out.meas
+    assert bool(meas.link_up.all()) and float(meas.leader_acc.abs().max()) > 0.1
+    mem = memory.update(None, meas, scen.dt)
+    obs = policy_observation(meas, dual_mode=True)
+    x = memory.with_memory(obs.self_obs, mem, meas.offsets, memory.acceleration(mem, meas))
+    actor = Actor("gat", scen.n_max, 32, normalize=True, residual=0.02, fuse="estimate",
+                  memory=True, memory_fuse="gate", leader_acc=True,
+                  tau=scen.dynamics.tau, v_max=scen.dynamics.v_max)
+    _zero_correction(actor)
+    with torch.no_grad():
+        got = actor(x, obs.nbr_obs, obs.nbr_mask)
+    want = DisplacementController(scen)(meas)
+    torch.testing.assert_close(got, want)
+    with torch.no_grad():
+        blind = displacement_action(x[..., 0:3], x[..., 3:9], actor.law)
+    assert float((blind - want).abs().max()) > 0.01
+
+
 def test_the_correction_is_bounded_and_the_action_stays_in_range():
     torch.manual_seed(0)
     actor = Actor("flatten", 3, 16, residual=0.25)

@@ -52,8 +52,9 @@ def export_onnx(policy: str | Path, out: str | Path, opset: int = 18) -> Path:
     n_max = int(meta["n_max"])
     model = _MeanAction(actor).eval()
     b = 3
-    # o1 is [10], or [17] for a policy with leader memory (its columns computed outside
-    # the network, by the runtime, with resform.simulation.memory)
+    # o1 is [10], or [17] for a policy with leader memory, [20] with its leader acceleration
+    # too (those columns computed outside the network, by the runtime, with
+    # resform.simulation.memory)
     example = (torch.zeros(b, actor.net.self_dim), torch.zeros(b, n_max, OBS_NBR_DIM),
                torch.zeros(b, n_max, dtype=torch.bool))
     out = Path(out)
@@ -69,6 +70,7 @@ def export_onnx(policy: str | Path, out: str | Path, opset: int = 18) -> Path:
             "decision_period": meta.get("decision_period", "1"),
             "memory": meta.get("memory", "0"), "memory_fuse": meta.get("memory_fuse", "trunk"),
             "memory_source": meta.get("memory_source", "own"),
+            "leader_acc": meta.get("leader_acc", "0"),
             "v_max": meta.get("v_max", str(dyn.v_max)),
             "yaw_rate_max": meta.get("yaw_rate_max", str(dyn.yaw_rate_max)),
             "layout": LAYOUT_VERSION, "source": str(policy),

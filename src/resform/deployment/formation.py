@@ -282,7 +282,9 @@ class FormationController:
         if getattr(self.policy, "memory", False):
             self.memory = leader_memory.remember(self.memory, meas, self.dt,
                                                  getattr(self.policy, "memory_source", "own"))
-            self_obs = leader_memory.with_memory(self_obs, self.memory, meas.offsets)
+            acc = (leader_memory.acceleration(self.memory, meas)
+                   if getattr(self.policy, "leader_acc", False) else None)
+            self_obs = leader_memory.with_memory(self_obs, self.memory, meas.offsets, acc)
         self_obs = self_obs[0]
         self._nbr[:, :self.n_meas] = obs.nbr_obs[0]
         self._mask[:, :self.n_meas] = obs.nbr_mask[0]

@@ -103,8 +103,11 @@ class OnnxPolicy:
         self.memory = self.metadata.get("memory", "0") == "1"
         # "relay": the memory takes the neighbours' relayed estimates (memory.relay)
         self.memory_source = self.metadata.get("memory_source", "own")
+        # the leader acceleration's columns after the memory's (memory.acceleration)
+        self.leader_acc = self.metadata.get("leader_acc", "0") == "1"
         dim = inputs["self_obs"].shape[-1]
-        self.self_dim = dim if isinstance(dim, int) else (17 if self.memory else 10)
+        self.self_dim = dim if isinstance(dim, int) else (
+            10 + (7 if self.memory else 0) + (3 if self.leader_acc else 0))
         self.output = self.session.get_outputs()[0].name
 
     def __call__(self, self_obs: np.ndarray, nbr_obs: np.ndarray,

@@ -17,7 +17,9 @@ The protocol, all of it here:
    same with the memory filled by the neighbours' relayed estimates
    (``PPOConfig.memory_source = "relay"``), ``gat-relay-res02-tilt30`` /
    ``gat-relay-res10-tilt30`` ``gat-relay-tilt30`` through the residual actor with a
-   correction of at most 0.02 / 0.1.
+   correction of at most 0.02 / 0.1, ``gat-relay-acc-tilt30`` /
+   ``gat-relay-acc-res02-tilt30`` ``gat-relay-tilt30`` / ``gat-relay-res02-tilt30`` with the
+   leader acceleration in o1 (``PPOConfig.leader_acc``).
    Beside them, rows that use no reinforcement learning: ``est-<encoder>`` (the
    displacement law on a link estimator fitted by regression,
    ``resform.learning.estimator``, one fit per seed, its one recipe untuned) and the
@@ -149,6 +151,19 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "gat-relay-res10-tilt30": {"algo": "ppo", "encoder": "gat", "fuse": "estimate",
                                "aux_coef": 1.0, "memory": True, "memory_fuse": "gate",
                                "memory_source": "relay", "residual": 0.1},
+    # after gat-relay-res02-tilt30 flew 0.58 m on the unattacked Circle: the law lacked the
+    # leader-acceleration feed-forward (a steady |a_1| / k_p), which o1 does not carry and
+    # a 0.02 bound cannot supply. PPOConfig.leader_acc gives the policy the acceleration the
+    # follower knows (the link's, or the remembered / relayed turn's): to the trunk alone
+    # (gat-relay-acc-tilt30) and also as the residual law's feed-forward
+    # (gat-relay-acc-res02-tilt30); each differs from its partner above in leader_acc only.
+    "gat-relay-acc-tilt30": {"algo": "ppo", "encoder": "gat", "fuse": "estimate",
+                             "aux_coef": 1.0, "memory": True, "memory_fuse": "gate",
+                             "memory_source": "relay", "leader_acc": True},
+    "gat-relay-acc-res02-tilt30": {"algo": "ppo", "encoder": "gat", "fuse": "estimate",
+                                   "aux_coef": 1.0, "memory": True, "memory_fuse": "gate",
+                                   "memory_source": "relay", "leader_acc": True,
+                                   "residual": 0.02},
 }
 #: The displacement law on a link estimator fitted by regression, one per encoder.
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",

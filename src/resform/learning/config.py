@@ -141,6 +141,11 @@ class PPOConfig(_Config):
         "follower's link estimate is a learned per-field blend g m + (1 - g) F agg of the "
         "remembered fields and the neighbour readout, the memory alone where it senses no "
         "neighbour")
+    leader_acc: bool = _f(False, "leader acceleration (ours, issue 14; needs memory = true): "
+                          "o1 gains 3 columns after the memory's, the leader acceleration the "
+                          "follower knows (the link's; jammed, the remembered or relayed "
+                          "turn's; resform.simulation.memory.acceleration), which the trunk "
+                          "sees and the residual law takes as its feed-forward")
     residual: float = _f(0.0, "residual actor (ours, issue 14): the action is the "
                          "displacement law's command on o1 (on o1* with fuse = estimate: "
                          "the link readout's estimate where jammed) plus a learned "
@@ -166,6 +171,9 @@ class PPOConfig(_Config):
         if self.memory_source == "relay" and not self.memory:
             raise ValueError("config field 'memory_source': 'relay' fills the leader memory, "
                              "so it needs memory = true")
+        if self.leader_acc and not self.memory:
+            raise ValueError("config field 'leader_acc': its columns come after the leader "
+                             "memory's, so it needs memory = true")
         if self.memory_fuse == "gate" and not (self.memory and self.fuse == "estimate"):
             raise ValueError("config field 'memory_fuse': 'gate' blends the leader memory "
                              "into the link estimate, so it needs memory = true and fuse = "

@@ -25,7 +25,7 @@ from torch import nn
 from resform.control.classical import KP, KV
 from resform.learning.encoders import make_encoder
 from resform.simulation.core import ACTION_DIM
-from resform.simulation.memory import MEMORY_DIM
+from resform.simulation.memory import ACC_DIM, MEMORY_DIM
 from resform.simulation.observation import OBS_NBR_DIM, OBS_SELF_DIM
 
 
@@ -83,6 +83,8 @@ LINK_FLAG = 9
 #: (:mod:`resform.simulation.memory`): remembered slot error and leader velocity, age.
 MEMORY_COLUMNS = slice(OBS_SELF_DIM, OBS_SELF_DIM + MEMORY_DIM)
 MEMORY_AGE = OBS_SELF_DIM + MEMORY_DIM - 1
+#: With ``leader_acc``, the leader acceleration's three columns come after the memory's.
+ACC_COLUMNS = slice(OBS_SELF_DIM + MEMORY_DIM, OBS_SELF_DIM + MEMORY_DIM + ACC_DIM)
 FUSE_MODES = ("concat", "estimate")
 #: How the leader memory enters the actor (``memory_fuse``).
 MEMORY_FUSES = ("trunk", "gate")
@@ -124,12 +126,20 @@ class EncodedMLP(nn.Module):
     with a memory and no neighbour (it flies the dead-reckoned sample, as
     ``pred-displacement`` does) and to 0 on a row with no memory. The trunk then acts on
     ``o1*`` as above. Shapes: agg ``[..., H]``, m and est ``[..., 6]``.
+
+    ``leader_acc`` (ours, issue 14, needs ``memory``): o1 carries three more columns after
+    the memory's, the leader acceleration the follower knows
+    (:func:`resform.simulation.memory.acceleration`: the link's, or the remembered or relayed
+    turn's), ``[B, F, 20]``. The trunk sees them (gated: o1*'s ten columns and these
+    three); the encoder and the link readout do not.
     """
 
     def __init__(self, encoder: str, n_max: int, out_dim: int, hidden: int = 256,
                  normalize: bool = True, fuse: str = "concat", memory: bool = False,
-                 memory_fuse: str = "trunk") -> None:
+                 memory_fuse: str = "trunk", leader_acc: bool = False) -> None:
         super().__init__()
+        if leader_acc and not memory:
+            raise ValueError("leader_acc needs memory (its columns come after the memory's)")
         if fuse not in FUSE_MODES:
             raise ValueError(f"fuse must be one of {FUSE_MODES}, not {fuse!r}")
         if memory_fuse not in MEMORY_FUSES:
@@ -141,11 +151,14 @@ class EncodedMLP(nn.Module):
         self.fuse = fuse
         self.memory = memory
         self.normalize = normalize
-        self.self_dim = OBS_SELF_DIM + (MEMORY_DIM if memory else 0)
+        self.leader_acc = leader_acc
+        self.self_dim = OBS_SELF_DIM + (MEMORY_DIM if memory else 0) + (
+            ACC_DIM if leader_acc else 0)
         self.norm_self = RunningNorm(self.self_dim)
         self.norm_nbr = RunningNorm(OBS_NBR_DIM)
         self.encoder = make_encoder(encoder, OBS_SELF_DIM, OBS_NBR_DIM, n_max)
-        trunk_in = ((OBS_SELF_DIM if self.gated else self.self_dim)
+        trunk_in = ((OBS_SELF_DIM + (ACC_DIM if leader_acc else 0) if self.gated
+                     else self.self_dim)
                     + (0 if fuse == "estimate" else self.encoder.out_dim))
         self.trunk = mlp(trunk_in, hidden, out_dim)
         n_link = LINK_FIELDS.stop - LINK_FIELDS.start
@@ -220,7 +233,11 @@ class EncodedMLP(nn.Module):
         fields = raw[..., LINK_FIELDS]
         if self.link_readout is not None:
             est = self._readout(feat, self_obs, raw, mask)
-            trunk_obs = self_obs[..., :OBS_SELF_DIM] if self.gated else self_obs
+            trunk_obs = self_obs
+            if self.gated:  # o1's ten columns (and the leader acceleration's three)
+                trunk_obs = (torch.cat([self_obs[..., :OBS_SELF_DIM], self_obs[..., ACC_COLUMNS]],
+                                       dim=-1) if self.leader_acc
+                             else self_obs[..., :OBS_SELF_DIM])
             out = self.trunk(self._estimated_self_obs(trunk_obs, est, link, source))
             if with_link:
                 if self.normalize:  # back to raw units (the estimate itself is not clipped)
@@ -308,7 +325,8 @@ class EncodedMLP(nn.Module):
             empty = torch.zeros_like(raw[..., MEMORY_COLUMNS])
             empty[..., -1] = 1.0
             raw = torch.cat([raw[..., :OBS_SELF_DIM],
-                             torch.where(fresh, empty, raw[..., MEMORY_COLUMNS])], dim=-1)
+                             torch.where(fresh, empty, raw[..., MEMORY_COLUMNS]),
+                             raw[..., MEMORY_COLUMNS.stop:]], dim=-1)  # (leader_acc's)
         target = (self.norm_self(true_self) if self.normalize else true_self)[..., LINK_FIELDS]
         has = self._has_source(raw, mask).squeeze(-1)
         blanked, nbr = self._normalized(raw, nbr, mask)
@@ -317,19 +335,23 @@ class EncodedMLP(nn.Module):
         return (sq * has).sum() / has.sum().clamp_min(1.0)
 
 
-def displacement_action(ego_vel: torch.Tensor, link: torch.Tensor,
-                        law: torch.Tensor) -> torch.Tensor:
-    """The displacement law (eq. controller3, without the leader-acceleration feed-forward,
-    which o1 does not carry) as a normalised action, exactly as
+def displacement_action(ego_vel: torch.Tensor, link: torch.Tensor, law: torch.Tensor,
+                        leader_acc: torch.Tensor | None = None) -> torch.Tensor:
+    """The displacement law (eq. controller3) as a normalised action, exactly as
     :class:`resform.control.classical.AccelerationController` commands it:
-    ``v_cmd = v_i + tau (-k_v (v_i - v_1) - k_p e_i)``, ``a = [clip(v_cmd / v_max), 0]``.
+    ``v_cmd = v_i + tau (a_1 - k_v (v_i - v_1) - k_p e_i)``, ``a = [clip(v_cmd / v_max), 0]``.
+    Without ``leader_acc`` (o1 does not carry it) the feed-forward ``a_1`` is 0, which
+    costs a steady slot error of ``|a_1| / k_p`` on a turning path (0.33 m at 2 m/s^2).
 
     Shapes: ego_vel ``[..., 3]``, link ``[..., 6]`` (slot error e_i, leader velocity v_1),
-    law ``[4]`` (tau, v_max, k_p, k_v) -> ``[..., 4]``.
+    law ``[4]`` (tau, v_max, k_p, k_v), leader_acc ``[..., 3]`` -> ``[..., 4]``.
     """
     tau, v_max, kp, kv = law.unbind()
     err, v1 = link[..., 0:3], link[..., 3:6]
-    v_cmd = ego_vel + tau * (-kv * (ego_vel - v1) - kp * err)
+    a = -kv * (ego_vel - v1) - kp * err
+    if leader_acc is not None:
+        a = a + leader_acc
+    v_cmd = ego_vel + tau * a
     return torch.cat([(v_cmd / v_max).clamp(-1.0, 1.0), torch.zeros_like(ego_vel[..., :1])],
                      dim=-1)
 
@@ -342,7 +364,8 @@ class Actor(nn.Module):
     ``residual > 0`` (ours, ``PPOConfig.residual``): the mean is
     ``clip(displacement_action(o1*) + residual * tanh(net), +-1)``, the classical law on
     the link fields the trunk acts on (with ``fuse = "estimate"``, the readout's estimate
-    on a jammed row) plus a bounded learned correction. ``tau`` and ``v_max`` are the
+    on a jammed row; with ``leader_acc``, its feed-forward on o1's leader acceleration)
+    plus a bounded learned correction. ``tau`` and ``v_max`` are the
     training scenario's (saved with the weights as the ``law`` buffer); the gains are
     :mod:`resform.control.classical`'s.
     """
@@ -352,7 +375,7 @@ class Actor(nn.Module):
                  residual: float = 0.0, tau: float = 0.1, v_max: float = 3.0,
                  **net_options: Any) -> None:
         """``net_options``: the :class:`EncodedMLP` options (``fuse``, ``memory``,
-        ``memory_fuse``)."""
+        ``memory_fuse``, ``leader_acc``)."""
         super().__init__()
         self.net = EncodedMLP(encoder, n_max, ACTION_DIM, hidden, normalize, **net_options)
         self.log_std = nn.Parameter(torch.full((ACTION_DIM,), float(init_log_std)))
@@ -366,7 +389,8 @@ class Actor(nn.Module):
         if self.residual <= 0:
             return torch.tanh(self.net(self_obs, nbr, mask))
         out, link = self.net(self_obs, nbr, mask, with_link=True)
-        base = displacement_action(self_obs[..., 0:3], link, self.law)
+        acc = self_obs[..., ACC_COLUMNS] if self.net.leader_acc else None
+        base = displacement_action(self_obs[..., 0:3], link, self.law, acc)
         return (base + self.residual * torch.tanh(out)).clamp(-1.0, 1.0)
 
 

@@ -39,6 +39,7 @@ def load_actor(name_or_dir: str | Path) -> tuple[Actor, dict[str, str]]:
                       normalize=meta.get("normalize", "0") == "1",
                       fuse=meta.get("fuse", "concat"), memory=meta.get("memory", "0") == "1",
                       memory_fuse=meta.get("memory_fuse", "trunk"),
+                      leader_acc=meta.get("leader_acc", "0") == "1",
                       residual=float(meta.get("residual", "0")))
         actor.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("actor.")})
     except (KeyError, RuntimeError, ValueError) as exc:
@@ -131,7 +132,9 @@ class PolicyController:
         if self.uses_memory:
             self.memory = leader_memory.remember(self.memory, meas, self.dt,
                                                  self.memory_source)
-            self_obs = leader_memory.with_memory(self_obs, self.memory, meas.offsets)
+            acc = (leader_memory.acceleration(self.memory, meas)
+                   if getattr(self.actor.net, "leader_acc", False) else None)
+            self_obs = leader_memory.with_memory(self_obs, self.memory, meas.offsets, acc)
         if self._held is None or self._calls % self.decision_period == 0:
             nbr, mask = obs.nbr_obs, obs.nbr_mask
             if self.n_max is not None:

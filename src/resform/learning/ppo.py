@@ -185,7 +185,7 @@ def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
 POOL_REFERENCE_FOLLOWERS = 6
 #: The fields of :class:`Trainer` that belong to the active member of a training pool.
 MEMBER_FIELDS = ("params", "step_fn", "n_envs", "out", "ep_return", "ep_error",
-                 "ep_attacked", "ep_len", "ep_limit", "memory")
+                 "ep_attacked", "ep_len", "ep_limit", "memory", "memory_acc")
 
 
 @dataclass
@@ -203,6 +203,7 @@ class PoolMember:
     ep_len: torch.Tensor | None = None
     ep_limit: torch.Tensor | None = None
     memory: leader_memory.LeaderMemory | None = None
+    memory_acc: torch.Tensor | None = None
 
 
 def pool_envs(n_envs: int, scen: Scenario) -> int:
@@ -239,6 +240,7 @@ class Trainer:
     ep_limit: torch.Tensor | None = None  # [B] the step at which each env's episode ends
     last_episode: dict | None = None
     memory: leader_memory.LeaderMemory | None = None  # cfg.memory: [B, F] leader memory
+    memory_acc: torch.Tensor | None = None  # cfg.leader_acc: [B, F, 3] (memory.acceleration)
     n_envs: int = 0  # environments (of the active member): cfg.n_envs without a pool
     n_max: int = 0  # the neighbour buffer the networks take (the pool's largest)
     pool: list[PoolMember] = field(default_factory=list)  # empty: one scenario
@@ -324,26 +326,31 @@ class Trainer:
             decisions = torch.randint(1, -(-T // dp) + 1, (B,), generator=self.sim_gen)
             self.ep_limit = torch.clamp(decisions * dp, max=T)
         self.memory = None
+        self.memory_acc = None
         self._remember()
 
     def _remember(self, fresh: torch.Tensor | None = None) -> None:
         """With ``cfg.memory``: take this step's measurements into the leader memory, once
         per simulator step (the dead-reckoning integrates over ``dt``). ``fresh`` ``[B]``:
         only those (re-spawned) environments start a new memory from their first
-        measurements; the others keep theirs untouched."""
+        measurements; the others keep theirs untouched. With ``cfg.leader_acc`` also the
+        leader acceleration it knows now (kept: a resumed rollout has no measurements)."""
         if not self.cfg.memory:
             return
         dt, src = self.params.scenario.dt, self.cfg.memory_source
         if fresh is None:
             self.memory = leader_memory.remember(self.memory, self.out.meas, dt, src)
-            return
-        assert self.memory is not None
-        new = leader_memory.remember(None, self.out.meas, dt, src)
-        self.memory = leader_memory.select_rows(fresh, new, self.memory)
+        else:
+            assert self.memory is not None
+            new = leader_memory.remember(None, self.out.meas, dt, src)
+            self.memory = leader_memory.select_rows(fresh, new, self.memory)
+        if self.cfg.leader_acc:
+            self.memory_acc = leader_memory.acceleration(self.memory, self.out.meas)
 
     def _obs(self) -> PolicyObservation:
         """The policy's observation now: the simulator's, with the leader memory's columns
-        appended to o1 when ``cfg.memory`` (``[B, F, 17]``)."""
+        appended to o1 when ``cfg.memory`` (``[B, F, 17]``), and the leader acceleration's
+        after them when ``cfg.leader_acc`` (``[B, F, 20]``)."""
         obs = self.out.obs
         nbr, mask = self._fit(obs.nbr_obs, obs.nbr_mask)
         obs = obs._replace(nbr_obs=nbr, nbr_mask=mask)
@@ -351,7 +358,7 @@ class Trainer:
             return obs
         offsets = self.params.offsets_all[1:]
         return obs._replace(self_obs=leader_memory.with_memory(obs.self_obs, self.memory,
-                                                               offsets))
+                                                               offsets, self.memory_acc))
 
     def _end_episodes(self, done: torch.Tensor) -> None:
         """Log the finished episodes of the envs ``done`` ``[B]`` and re-spawn those envs."""
@@ -532,6 +539,7 @@ class Trainer:
                 "n_max": str(self.n_max), "hidden": str(self.cfg.hidden),
                 "fuse": self.cfg.fuse, "memory": str(int(self.cfg.memory)),
                 "memory_fuse": self.cfg.memory_fuse, "memory_source": self.cfg.memory_source,
+                "leader_acc": str(int(self.cfg.leader_acc)),
                 "residual": str(self.cfg.residual),
                 "decision_period": str(self.cfg.decision_period),
                 "normalize": str(int(self.cfg.normalize)),
@@ -566,6 +574,8 @@ class Trainer:
         t["ep.len"], t["ep.limit"] = self.ep_len, self.ep_limit
         if self.memory is not None:
             t.update({f"memory.{k}": v for k, v in self.memory._asdict().items()})
+        if self.memory_acc is not None:
+            t["memory_acc"] = self.memory_acc
         return t
 
     def load_state(self, policy: dict[str, torch.Tensor], resume: dict[str, torch.Tensor],
@@ -611,6 +621,11 @@ class Trainer:
                                  "(a run saved without memory = true)")
             self.memory = leader_memory.LeaderMemory(
                 **{k: resume[f"memory.{k}"].clone() for k in leader_memory.LeaderMemory._fields})
+        if self.cfg.leader_acc:
+            if "memory_acc" not in resume:
+                raise ValueError("resume file: no leader acceleration (a run saved without "
+                                 "leader_acc = true)")
+            self.memory_acc = resume["memory_acc"].clone()
 
 
 def build_trainer(cfg: PPOConfig) -> Trainer:
@@ -633,9 +648,9 @@ def build_trainer(cfg: PPOConfig) -> Trainer:
     actor = Actor(cfg.encoder, n_max, cfg.hidden, cfg.init_log_std, cfg.normalize,
                   residual=cfg.residual, tau=velocity_time_constant(scen),
                   v_max=scen.dynamics.v_max, fuse=cfg.fuse, memory=cfg.memory,
-                  memory_fuse=cfg.memory_fuse)
+                  memory_fuse=cfg.memory_fuse, leader_acc=cfg.leader_acc)
     critic = Critic(cfg.encoder, n_max, cfg.hidden, cfg.normalize, fuse=cfg.fuse,
-                    memory=cfg.memory, memory_fuse=cfg.memory_fuse)
+                    memory=cfg.memory, memory_fuse=cfg.memory_fuse, leader_acc=cfg.leader_acc)
     opt = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()), lr=cfg.lr)
     members = []
     for b, sc in zip(n_envs, scenarios, strict=True):

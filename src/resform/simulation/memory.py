@@ -37,6 +37,9 @@ Array = Any
 #: Columns the memory adds to o1 (``docs/observation.md``): remembered slot error (3),
 #: remembered leader velocity (3), age feature (1).
 MEMORY_DIM = 7
+#: Columns ``leader_acc`` adds after the memory's (``PPOConfig.leader_acc``): the leader
+#: acceleration (:func:`acceleration`).
+ACC_DIM = 3
 #: The age feature is ``age / (age + AGE_SCALE)``: 0 for a fresh sample, 0.5 at
 #: ``AGE_SCALE`` seconds, below 1 at any age; exactly 1 means "no sample yet".
 AGE_SCALE = 5.0
@@ -134,10 +137,24 @@ def columns(mem: LeaderMemory, offsets: Array) -> Array:
     return xp.concat([(mem.rel - offsets) * k3, mem.vel * k3, age[..., None]], axis=-1)
 
 
-def with_memory(self_obs: Array, mem: LeaderMemory, offsets: Array) -> Array:
-    """o1 ``[B, F, 10]`` with the memory columns appended: ``[B, F, 17]``."""
+def acceleration(mem: LeaderMemory, meas: Measurements) -> Array:
+    """The leader acceleration a follower knows ``[B, F, 3]``: the link sample's where the
+    link is up, else the remembered turn's centripetal one (:func:`centripetal`; after
+    :func:`relay`, the turn of the estimate relayed to it). It is the displacement law's
+    feed-forward term, which o1 does not carry."""
+    xp = array_namespace(mem.rel)
+    return xp.where(meas.link_up[..., None], meas.leader_acc, centripetal(mem))
+
+
+def with_memory(self_obs: Array, mem: LeaderMemory, offsets: Array,
+                leader_acc: Array | None = None) -> Array:
+    """o1 ``[B, F, 10]`` with the memory columns appended: ``[B, F, 17]``, and after them
+    ``leader_acc`` ``[B, F, 3]`` when given (:func:`acceleration`): ``[B, F, 20]``."""
     xp = array_namespace(self_obs)
-    return xp.concat([self_obs, columns(mem, offsets)], axis=-1)
+    parts = [self_obs, columns(mem, offsets)]
+    if leader_acc is not None:
+        parts.append(xp.astype(leader_acc, self_obs.dtype))
+    return xp.concat(parts, axis=-1)
 
 
 #: Message rounds per control step of :func:`relay`: a leader estimate travels at most this
