@@ -19,7 +19,8 @@ The protocol, all of it here:
    ``gat-relay-res10-tilt30`` ``gat-relay-tilt30`` through the residual actor with a
    correction of at most 0.02 / 0.1, ``gat-relay-acc-tilt30`` /
    ``gat-relay-acc-res02-tilt30`` ``gat-relay-tilt30`` / ``gat-relay-res02-tilt30`` with the
-   leader acceleration in o1 (``PPOConfig.leader_acc``).
+   leader acceleration in o1 (``PPOConfig.leader_acc``), and ``gat-relay-acc-dr`` /
+   ``gat-relay-acc-res02-dr`` their partners on ``train-dr``.
    Beside them, rows that use no reinforcement learning: ``est-<encoder>`` (the
    displacement law on a link estimator fitted by regression,
    ``resform.learning.estimator``, one fit per seed, its one recipe untuned) and the
@@ -164,6 +165,15 @@ VARIANTS: dict[str, dict[str, Any]] = {
                                    "aux_coef": 1.0, "memory": True, "memory_fuse": "gate",
                                    "memory_source": "relay", "leader_acc": True,
                                    "residual": 0.02},
+    # their train-dr partners (gat-relay-dr + leader_acc, and + residual 0.02); only the
+    # one whose tilt30 partner has the lower validation mean trains (docs/design.md)
+    "gat-relay-acc-dr": {"algo": "ppo", "encoder": "gat", "fuse": "estimate", "aux_coef": 1.0,
+                         "memory": True, "memory_fuse": "gate", "memory_source": "relay",
+                         "leader_acc": True, "scenario": "train-dr", "sim": "eager"},
+    "gat-relay-acc-res02-dr": {"algo": "ppo", "encoder": "gat", "fuse": "estimate",
+                               "aux_coef": 1.0, "memory": True, "memory_fuse": "gate",
+                               "memory_source": "relay", "leader_acc": True,
+                               "residual": 0.02, "scenario": "train-dr", "sim": "eager"},
 }
 #: The displacement law on a link estimator fitted by regression, one per encoder.
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",
