@@ -133,3 +133,39 @@ def test_a_residual_policy_trains_saves_loads_and_exports(tmp_path):
     with torch.no_grad():
         ref = actor(x, nbr, mask).numpy()
     np.testing.assert_allclose(pol(x.numpy(), nbr.numpy(), mask.numpy()), ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("law", ["displacement", "reference"])
+def test_with_no_correction_the_laws_hold_the_unattacked_circle(law):
+    """Known answer in closed loop: the trunk's output zeroed, the residual actor with the
+    leader acceleration (its feed-forward) flies the unattacked Circle within a few cm, by
+    either law (the classical displacement controller holds 0.02 m there)."""
+    from resform.evaluation.rollout import run_episodes
+    from resform.learning.policies import PolicyController
+
+    scen = load_scenario("circle-no-attack").with_(episode_steps=500)
+    actor = Actor("gat", scen.n_max, 16, normalize=True, residual=0.02, fuse="estimate",
+                  memory=True, memory_fuse="gate", leader_acc=True, residual_law=law,
+                  tau=scen.dynamics.tau, v_max=scen.dynamics.v_max)
+    _zero_correction(actor)
+    actor.eval()
+    ctl = PolicyController(actor, "law", dt=scen.dt, memory_source="relay")
+    s = run_episodes(scen, ctl, "law", episodes=2, seed=0).summary()
+    assert s["formation_error"] < 0.05 and s["collision_rate"] == 0.0
+
+
+def test_the_reference_law_is_critically_damped_and_commands_an_absolute_velocity():
+    """Known answer: on the slot with the leader's velocity the command is the leader's
+    velocity plus tau a_1; a slot error e adds -e / (4 tau); the ego velocity does not
+    enter (exploration noise on it does not integrate)."""
+    from resform.learning.networks import reference_action
+
+    law = torch.tensor([0.1, 3.0, 6.0, 0.5])
+    v1, a1 = torch.tensor([0.6, -0.3, 0.0]), torch.tensor([0.0, 1.0, 0.0])
+    e = torch.tensor([0.2, 0.0, -0.1])
+    for ego in (v1, torch.tensor([2.0, 2.0, 2.0])):
+        got = reference_action(ego, torch.cat([e, v1]), law, a1)
+        want = (v1 + 0.1 * a1 - e / 0.4) / 3.0
+        torch.testing.assert_close(got, torch.cat([want, torch.zeros(1)]))
+    with pytest.raises(ValueError, match="residual_law"):
+        Actor("flatten", 3, 16, residual=0.1, residual_law="bogus")

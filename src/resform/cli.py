@@ -251,8 +251,8 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("eval", help="evaluate one controller on one mission or scenario file")
     e.add_argument("--controller", required=True,
                    help="distance | displacement | angle | nbr-displacement | "
-                   "pred-displacement | relay-displacement | est-displacement | ppo | sac | "
-                   "gat | gat-dr")
+                   "pred-displacement | relay-displacement | relay-reference | "
+                   "est-displacement | ppo | sac | gat | gat-dr | gat-relay")
     g = e.add_mutually_exclusive_group(required=True)
     g.add_argument("--mission", choices=BUILTIN_MISSIONS, help="a built-in mission")
     g.add_argument("--scenario", help="a scenario TOML file")

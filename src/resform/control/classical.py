@@ -235,6 +235,25 @@ class RelayDisplacementController(PredictiveDisplacementController):
         return self.law_on_memory(meas, self.memory, acc)
 
 
+class RelayReferenceController(RelayDisplacementController):
+    """``relay-displacement`` with critically damped gains (ours, issue 14): ``k_v = 1 /
+    tau``, ``k_p = 1 / (4 tau^2)`` (10 /s and 25 /s^2 for the point mass), which make the
+    command the velocity-reference law ``v_cmd = v_1 + tau a_1 - e_i / (4 tau)`` of
+    :func:`resform.learning.networks.reference_action`: the ego velocity cancels, and the
+    slot error obeys ``e'' + e' / tau + e / (4 tau^2) = 0`` (both poles at ``-1 / (2
+    tau)``) where the paper's gains (k_p 6, k_v 0.5) give a damping ratio of 0.1. The
+    learning-free partner of ``PPOConfig.residual_law = "reference"``.
+    """
+
+    name = "relay-reference"
+
+    def __init__(self, scenario: Scenario, kp: float | None = None,
+                 kv: float | None = None) -> None:
+        tau = velocity_time_constant(scenario)
+        super().__init__(scenario, 1.0 / (4.0 * tau * tau) if kp is None else kp,
+                         1.0 / tau if kv is None else kv)
+
+
 CLASSICAL = {
     "displacement": DisplacementController,
     "distance": DistanceController,
@@ -242,4 +261,5 @@ CLASSICAL = {
     "nbr-displacement": NeighbourDisplacementController,
     "pred-displacement": PredictiveDisplacementController,
     "relay-displacement": RelayDisplacementController,
+    "relay-reference": RelayReferenceController,
 }

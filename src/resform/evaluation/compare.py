@@ -20,11 +20,13 @@ The protocol, all of it here:
    correction of at most 0.02 / 0.1, ``gat-relay-acc-tilt30`` /
    ``gat-relay-acc-res02-tilt30`` ``gat-relay-tilt30`` / ``gat-relay-res02-tilt30`` with the
    leader acceleration in o1 (``PPOConfig.leader_acc``), and ``gat-relay-acc-dr`` /
-   ``gat-relay-acc-res02-dr`` their partners on ``train-dr``.
+   ``gat-relay-acc-res02-dr`` their partners on ``train-dr``, ``gat-relay-ref-dr``
+   ``gat-relay-acc-res02-dr`` on the velocity-reference law (``PPOConfig.residual_law``).
    Beside them, rows that use no reinforcement learning: ``est-<encoder>`` (the
    displacement law on a link estimator fitted by regression,
    ``resform.learning.estimator``, one fit per seed, its one recipe untuned) and the
-   learning-free ``nbr-displacement``, ``pred-displacement`` and ``relay-displacement``
+   learning-free ``nbr-displacement``, ``pred-displacement``, ``relay-displacement`` and
+   ``relay-reference``
    (one row each, no seeds).
 2. **Tuning** (``GRIDS``, chosen once before any run, one grid of four points per
    algorithm): PPO learning rate x ``std_final``, SAC learning rate x initial entropy
@@ -174,13 +176,22 @@ VARIANTS: dict[str, dict[str, Any]] = {
                                "aux_coef": 1.0, "memory": True, "memory_fuse": "gate",
                                "memory_source": "relay", "leader_acc": True,
                                "residual": 0.02, "scenario": "train-dr", "sim": "eager"},
+    # after the displacement law under the residual random-walked its exploration noise
+    # (training error 0.5 m) and its lightly damped gains (damping ratio 0.1) learned a
+    # correction that cost precision: the critically damped velocity-reference law
+    # (PPOConfig.residual_law = "reference", relay-reference's) under the same 0.02 bound
+    # with its feed-forward; differs from gat-relay-acc-res02-dr in the law only
+    "gat-relay-ref-dr": {"algo": "ppo", "encoder": "gat", "fuse": "estimate", "aux_coef": 1.0,
+                         "memory": True, "memory_fuse": "gate", "memory_source": "relay",
+                         "leader_acc": True, "residual": 0.02, "residual_law": "reference",
+                         "scenario": "train-dr", "sim": "eager"},
 }
 #: The displacement law on a link estimator fitted by regression, one per encoder.
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",
                                       "est-flatten": "flatten"}
 #: Learning-free rows (one evaluation, no training seeds).
 CLASSICAL_VARIANTS: tuple[str, ...] = ("nbr-displacement", "pred-displacement",
-                                        "relay-displacement")
+                                        "relay-displacement", "relay-reference")
 ALL_VARIANTS = (*VARIANTS, *ESTIMATOR_VARIANTS, *CLASSICAL_VARIANTS)
 
 #: The rollout layout of every variant: the trainers' defaults (PPO: the paper's

@@ -21,14 +21,15 @@ LEARNED_NAMES = ("ppo", "sac", "gat")
 #: GAT whose leader memory is relayed between followers (``gat-relay-tilt30``'s pick).
 GENERAL_NAMES = ("gat-dr", "gat-relay")
 #: Learning-free controllers beyond the paper's three (not in its table; ``--controllers``).
-EXTRA_CLASSICAL = ("nbr-displacement", "pred-displacement", "relay-displacement")
+EXTRA_CLASSICAL = ("nbr-displacement", "pred-displacement", "relay-displacement",
+                   "relay-reference")
 #: The displacement law on a learned link estimator (resform.learning.estimator).
 ESTIMATOR_NAMES = ("est-displacement",)
 #: ``GUARD + name``: controller ``name`` behind the spoofing guard.
 GUARD = "guard-"
 DISPLAY = {"distance": "Distance", "displacement": "Displacement", "angle": "Angle",
            "nbr-displacement": "Nbr-displacement", "pred-displacement": "Pred-displacement",
-           "relay-displacement": "Relay-displacement",
+           "relay-displacement": "Relay-displacement", "relay-reference": "Relay-reference",
            "est-displacement": "Est-displacement",
            "ppo": "PPO", "sac": "SAC", "gat": "GAT", "gat-dr": "GAT-DR",
            "gat-relay": "GAT-relay", "policy": "Policy"}

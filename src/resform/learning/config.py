@@ -152,6 +152,12 @@ class PPOConfig(_Config):
                          "correction bounded by this many units of the normalised action "
                          "(1 = v_max); 0: the network's action alone (the paper's)",
                          ge=0.0, le=2.0)
+    residual_law: Literal["displacement", "reference"] = _f(
+        "displacement", "the law under the residual actor's correction (with residual > 0): "
+        "displacement (the paper's, v_i + tau a, the classical controllers' command) | "
+        "reference (ours, issue 14: v_1 + tau a_1 - e_i / (4 tau), critically damped, an "
+        "absolute velocity command that exploration noise does not random-walk; "
+        "resform.learning.networks.reference_action)")
     reward_error: Literal["squared", "linear"] = _f(
         "squared", "the formation term of the reward: squared, the paper's -e_i^2 / T_max; "
         "linear (ours, issue 14): -e_i / T_max, so that a follower metres off (a blackout, "

@@ -356,6 +356,36 @@ def displacement_action(ego_vel: torch.Tensor, link: torch.Tensor, law: torch.Te
                      dim=-1)
 
 
+def reference_action(ego_vel: torch.Tensor, link: torch.Tensor, law: torch.Tensor,
+                     leader_acc: torch.Tensor | None = None) -> torch.Tensor:
+    """The velocity-reference law (ours, ``PPOConfig.residual_law = "reference"``) as a
+    normalised action: ``v_cmd = v_1 + tau a_1 - e_i / (4 tau)``, ``a = [clip(v_cmd /
+    v_max), 0]``.
+
+    Through the velocity loop (``v' = (v_cmd - v) / tau``) the slot error obeys
+    ``e'' + e' / tau + e / (4 tau^2) = 0``: critically damped, both poles at ``-1 / (2 tau)``
+    (-5 /s for the point mass), with no steady error on a turning path when ``leader_acc``
+    is given. Unlike the displacement law's ``v_i + tau a`` it commands an absolute
+    velocity, so exploration noise on the action does not integrate into the velocity, and
+    a held correction ``d`` costs a steady slot error of ``4 tau d v_max`` (0.024 m at
+    ``d = 0.02``) instead of ``d v_max / (tau k_p)`` (0.1 m). ``ego_vel`` is unused (kept
+    for the displacement law's signature).
+
+    Shapes: as :func:`displacement_action`.
+    """
+    tau, v_max = law[0], law[1]
+    err, v1 = link[..., 0:3], link[..., 3:6]
+    v_cmd = v1 - err / (4.0 * tau)
+    if leader_acc is not None:
+        v_cmd = v_cmd + tau * leader_acc
+    return torch.cat([(v_cmd / v_max).clamp(-1.0, 1.0), torch.zeros_like(ego_vel[..., :1])],
+                     dim=-1)
+
+
+#: The laws a residual actor can build on (``PPOConfig.residual_law``).
+RESIDUAL_LAWS = {"displacement": displacement_action, "reference": reference_action}
+
+
 class Actor(nn.Module):
     """Gaussian policy with tanh-bounded mean and state-independent log-std (the std PPO
     explores with is ``resform.learning.ppo.capped_log_std`` of it when the config sets
@@ -365,7 +395,8 @@ class Actor(nn.Module):
     ``clip(displacement_action(o1*) + residual * tanh(net), +-1)``, the classical law on
     the link fields the trunk acts on (with ``fuse = "estimate"``, the readout's estimate
     on a jammed row; with ``leader_acc``, its feed-forward on o1's leader acceleration)
-    plus a bounded learned correction. ``tau`` and ``v_max`` are the
+    plus a bounded learned correction; ``residual_law = "reference"``: the velocity-reference
+    law of :func:`reference_action` instead. ``tau`` and ``v_max`` are the
     training scenario's (saved with the weights as the ``law`` buffer); the gains are
     :mod:`resform.control.classical`'s.
     """
@@ -373,13 +404,17 @@ class Actor(nn.Module):
     def __init__(self, encoder: str, n_max: int, hidden: int = 256,
                  init_log_std: float = math.log(1.0 / 3.0), normalize: bool = False,
                  residual: float = 0.0, tau: float = 0.1, v_max: float = 3.0,
-                 **net_options: Any) -> None:
+                 residual_law: str = "displacement", **net_options: Any) -> None:
         """``net_options``: the :class:`EncodedMLP` options (``fuse``, ``memory``,
         ``memory_fuse``, ``leader_acc``)."""
         super().__init__()
         self.net = EncodedMLP(encoder, n_max, ACTION_DIM, hidden, normalize, **net_options)
         self.log_std = nn.Parameter(torch.full((ACTION_DIM,), float(init_log_std)))
         self.residual = float(residual)
+        if residual_law not in RESIDUAL_LAWS:
+            raise ValueError(f"residual_law must be one of {tuple(RESIDUAL_LAWS)}, "
+                             f"not {residual_law!r}")
+        self.residual_law = residual_law
         if self.residual > 0:
             self.register_buffer("law", torch.tensor([tau, v_max, KP, KV]))
 
@@ -390,7 +425,7 @@ class Actor(nn.Module):
             return torch.tanh(self.net(self_obs, nbr, mask))
         out, link = self.net(self_obs, nbr, mask, with_link=True)
         acc = self_obs[..., ACC_COLUMNS] if self.net.leader_acc else None
-        base = displacement_action(self_obs[..., 0:3], link, self.law, acc)
+        base = RESIDUAL_LAWS[self.residual_law](self_obs[..., 0:3], link, self.law, acc)
         return (base + self.residual * torch.tanh(out)).clamp(-1.0, 1.0)
 
 

@@ -540,7 +540,7 @@ class Trainer:
                 "fuse": self.cfg.fuse, "memory": str(int(self.cfg.memory)),
                 "memory_fuse": self.cfg.memory_fuse, "memory_source": self.cfg.memory_source,
                 "leader_acc": str(int(self.cfg.leader_acc)),
-                "residual": str(self.cfg.residual),
+                "residual": str(self.cfg.residual), "residual_law": self.cfg.residual_law,
                 "decision_period": str(self.cfg.decision_period),
                 "normalize": str(int(self.cfg.normalize)),
                 "v_max": str(self.params.scenario.dynamics.v_max),
@@ -646,7 +646,8 @@ def build_trainer(cfg: PPOConfig) -> Trainer:
     torch.manual_seed(cfg.seed)
     # the residual law's constants are the first member's (a pool's drone models may differ)
     actor = Actor(cfg.encoder, n_max, cfg.hidden, cfg.init_log_std, cfg.normalize,
-                  residual=cfg.residual, tau=velocity_time_constant(scen),
+                  residual=cfg.residual, residual_law=cfg.residual_law,
+                  tau=velocity_time_constant(scen),
                   v_max=scen.dynamics.v_max, fuse=cfg.fuse, memory=cfg.memory,
                   memory_fuse=cfg.memory_fuse, leader_acc=cfg.leader_acc)
     critic = Critic(cfg.encoder, n_max, cfg.hidden, cfg.normalize, fuse=cfg.fuse,
