@@ -277,3 +277,24 @@ def test_relay_gives_the_same_values_on_numpy():
         assert isinstance(b, np.ndarray)
         np.testing.assert_allclose(b, a.numpy(), atol=1e-6)
     np.testing.assert_allclose(acc_n, acc_t.numpy(), atol=1e-6)
+
+
+def test_relay_reference_commands_the_velocity_reference_law_on_a_linked_follower():
+    """Known answer: with k_v = 1 / tau and k_p = 1 / (4 tau^2) the command is
+    ``v_1 + tau a_1 - e / (4 tau)`` whatever the follower's own velocity, and on the
+    unattacked Circle it holds the slot far tighter than the paper's gains do."""
+    from resform.control.classical import RelayReferenceController
+
+    scen = load_scenario("circle-no-attack")
+    out = Simulator(scen, seed=0).reset(3)
+    meas = out.meas._replace(ego_vel=torch.randn_like(out.meas.ego_vel))
+    tau, v_max = scen.dynamics.tau, scen.dynamics.v_max
+    ctl = RelayReferenceController(scen)
+    assert (ctl.kp, ctl.kv) == (1.0 / (4 * tau * tau), 1.0 / tau)
+    e = meas.leader_rel - meas.offsets
+    want = (meas.leader_vel + tau * meas.leader_acc - e / (4 * tau)) / v_max
+    torch.testing.assert_close(ctl(meas)[..., :3], want.clamp(-1.0, 1.0))
+    ref = run_episodes(scen, RelayReferenceController(scen), "r", 4, 0).summary()
+    disp = run_episodes(scen, DisplacementController(scen), "d", 4, 0).summary()
+    assert ref["formation_error"] < 0.5 * disp["formation_error"]
+    assert ref["collision_rate"] == 0.0
