@@ -15,7 +15,7 @@ the poses to the commands being ready), of the whole tick including the log reco
 the share of the observation code and of onnxruntime (timed in isolation on the same
 inputs).
 
-    python benchmarks/flight_latency.py [--ticks 5000] [--policy gat|PATH.onnx] [--json FILE]
+    python benchmarks/flight_latency.py [--ticks 5000] [--policy gat|PATH.onnx|relay-reference] [--json FILE]
 """
 
 from __future__ import annotations
@@ -43,15 +43,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ticks", type=int, default=5000)
     ap.add_argument("--warmup", type=int, default=200)
     ap.add_argument("--policy", default=None,
-                    help="shipped name, policy/run directory or .onnx (default: gat if "
-                         "shipped, else a linear test policy)")
+                    help="shipped name, policy/run directory, .onnx or a learning-free law "
+                         "(relay-reference, ...; default: gat if shipped, else a linear "
+                         "test policy)")
     ap.add_argument("--json", help="write {p50_ms, p99_ms, ...} here")
     args = ap.parse_args(argv)
 
     from resform.deployment.flight import FlightRuntime
     from resform.deployment.flight_config import load_flight_config
     from resform.deployment.flight_log import FlightLogWriter
-    from resform.deployment.policy import OnnxPolicy, resolve_policy_onnx
+    from resform.control.laws import LAWS
+    from resform.deployment.policy import LawPolicy, OnnxPolicy, resolve_policy_onnx
     from resform.deployment.pose import Pose, PoseSource
     from resform.deployment.safety import DroneStatus
     from resform.learning.locate import shipped_policy_names
@@ -66,11 +68,12 @@ def main(argv: list[str] | None = None) -> int:
 
         onnx_path = _simple_policy_onnx(tmp / "linear.onnx")
         source = "linear test policy"
-    else:
-        onnx_path = resolve_policy_onnx(source)
-    policy = OnnxPolicy(onnx_path, threads=1)
-
     cfg = load_flight_config("paper_flight")
+    if source in LAWS:  # a learning-free law (resform.control.laws), no ONNX
+        policy = LawPolicy(source, cfg.control.law_tau, 1.0 / cfg.control.control_hz)
+    else:
+        policy = OnnxPolicy(onnx_path if source == "linear test policy"
+                            else resolve_policy_onnx(source), threads=1)
     base = np.array([0.0, -1.5, 1.0]) + np.asarray(cfg.offsets_all)
     rng = np.random.default_rng(0)
     t0 = time.monotonic()
@@ -137,18 +140,21 @@ def main(argv: list[str] | None = None) -> int:
     z = np.zeros(3)
     from resform.simulation.observation import measure, policy_observation, under_attack
 
-    def observation() -> None:
+    def observation():  # -> the measurements
         p = pos.astype(np.float32)[None]
         v = vel.astype(np.float32)[None]
         up = ~under_attack(p[:, 1:], ctl.att_pos, ctl.att_range, ctl.att_targets)
         m = measure(p, v, np.zeros((1, 3), np.float32), up, ctl.offsets_all, cfg.comm_range,
                     ctl.n_meas, self_mask=ctl.self_mask)
         policy_observation(m, dual_mode=True)
+        return m
 
     out = ctl.step(pos, vel, usable, pos[0], z, z)
+    meas = observation()
+    decide = (("law", lambda: policy.velocity_command(meas)) if isinstance(policy, LawPolicy)
+              else ("onnx", lambda: policy(out.self_obs, out.nbr_obs, out.nbr_mask)))
     parts = {}
-    for name, fn in (("observation", observation),
-                     ("onnx", lambda: policy(out.self_obs, out.nbr_obs, out.nbr_mask))):
+    for name, fn in (("observation", observation), decide):
         ts = []
         for _ in range(args.warmup):
             fn()
@@ -163,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     res = {**_pct(compute), "with_log": _pct(whole), "parts": parts,
            "share_of_p50": {k: v["p50_ms"] / _pct(compute)["p50_ms"] for k, v in parts.items()},
            "ticks": args.ticks, "drones": rt.n, "policy": source,
-           "onnx_n_max": policy.n_max, "torch_imported": "torch" in sys.modules,
+           "n_max": policy.n_max, "torch_imported": "torch" in sys.modules,
            "onnx_threads": 1, "overrun_budget_ms": 1e3 / cfg.control.control_hz,
            "load": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
     print(f"pose -> commands, {rt.n} drones, {args.ticks} ticks, policy {source}: "

@@ -272,6 +272,7 @@ def test_paper_flight_config() -> None:
     (lambda r: r["leader"]["trajectory"].update(type="spiral"), "leader.trajectory.type"),
     (lambda r: r["leader"]["trajectory"].update(period=-1.0), "leader.trajectory.period"),
     (lambda r: r["rates"].update(control_hz=1.0), "rates.control_hz"),
+    (lambda r: r["control"].update(law_tau=0.0), "control.law_tau"),
     (lambda r: r["mocap"].update(kind="vicon"), "mocap.kind"),
     (lambda r: r["mocap"].update(axes="xup"), "mocap.axes"),
     (lambda r: r["policy"].update(velocity="radar"), "policy.velocity"),
@@ -329,6 +330,93 @@ def test_runtime_uses_the_training_observation_code(simple_policy: OnnxPolicy) -
     assert out2.nbr_mask[0].sum() >= 1 and not out2.nbr_mask[1:].any()
 
 
+def _law_flight_config(law: str, control_hz: float = 50.0, law_tau: float = 0.1):
+    from dataclasses import replace
+
+    cfg = load_flight_config("paper_flight")
+    return cfg.with_(policy=replace(cfg.policy, source=law),
+                     control=replace(cfg.control, control_hz=control_hz, law_tau=law_tau))
+
+
+def test_flight_flies_relay_reference_with_the_simulators_law() -> None:
+    """``policy.source = "relay-reference"`` flies the learning-free law on the tick's
+    measurements: known answers (linked, ``v_cmd = v_1 - e / (4 tau)``; jammed, the
+    dead-reckoned error of a follower drifting off its slot), and tick for tick the same
+    commands as the simulator's ``RelayReferenceController`` on the same measurements."""
+    from resform.control.classical import RelayReferenceController
+    from resform.deployment.policy import LawPolicy, load_flight_policy
+    from resform.simulation.observation import Measurements
+    from resform.simulation.scenario import load_scenario
+
+    cfg = _law_flight_config("relay-reference")
+    pol = load_flight_policy(cfg)
+    assert isinstance(pol, LawPolicy)
+    assert (pol.law.kp, pol.law.kv, pol.law.dt) == pytest.approx((25.0, 10.0, 0.02))
+    ctl = FormationController(cfg, pol)
+    assert pol.law.memory is None  # the warm-up's memory is dropped
+    seen: list = []
+    inner = pol.law.velocity_command
+    pol.law.velocity_command = lambda m: (seen.append(m), inner(m))[1]
+    n, dt = cfg.n_drones, 0.02
+    v1 = np.array([0.0, 0.3, 0.0])
+    pos = LEADER_START + np.array(cfg.offsets_all) + [0.0, 0.0, 1.0]
+    pos[2, 0] += 0.1  # f3 10 cm off its slot
+    vel = np.tile(v1, (n, 1))
+    z = np.zeros(3)
+    ctl.att_targets[:] = False
+    out = ctl.step(pos, vel, np.ones(n, bool), pos[0], v1, z)
+    np.testing.assert_allclose(out.cmd[2], v1 + [-0.1 / 0.4, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(out.cmd[[1, 3, 4]], np.tile(v1, (3, 1)), atol=1e-6)
+    # f2 jammed (its neighbours too far to relay: it flies on its own memory), drifting
+    # at +5 cm/s in x: its memory dead-reckons that drift with its own velocity
+    ctl.att_targets[:, 0], ctl.att_range[:] = True, 1e3
+    drift = np.array([0.05, 0.0, 0.0])
+    vel[1] = v1 + drift
+    for _ in range(10):
+        pos = pos + vel * dt
+        out = ctl.step(pos, vel, np.ones(n, bool), pos[0], v1, z)
+    assert out.attacked.tolist() == [True, False, False, False]
+    e2 = pos[1] - pos[0] - np.array(cfg.offsets_all[1])
+    np.testing.assert_allclose(e2, 10 * dt * drift, atol=1e-9)
+    # the memory's trapezoid (its velocity jumped at the first jammed tick) is half a step
+    # of drift behind the truth
+    np.testing.assert_allclose(out.cmd[1], v1 - (e2 - 0.5 * dt * drift) / 0.4, atol=1e-5)
+    # the simulator's controller, fed the same measurements in order, commands the same
+    sim = RelayReferenceController(load_scenario("circle"))
+    assert (sim.kp, sim.kv, sim.dt, sim.tau) == pytest.approx((25.0, 10.0, 0.02, 0.1))
+    pol.law.reset()  # replay the flight's measurements through both, from empty memories
+    got, want = [], []
+    for m in seen:
+        got.append(np.asarray(inner(m))[0])
+        tm = Measurements(*(torch.as_tensor(x) if isinstance(x, np.ndarray) else x
+                            for x in m))
+        want.append((tm.ego_vel + sim.tau * sim.acceleration(tm))[0].numpy())
+    assert len(seen) == 11
+    np.testing.assert_allclose(np.stack(got), np.stack(want), atol=1e-5)
+
+
+@pytest.mark.parametrize("law", ["displacement", "pred-displacement", "relay-displacement"])
+def test_flight_flies_each_law_with_its_gains(law: str) -> None:
+    """Every law of ``resform.control.laws.LAWS`` is a ``policy.source``: the paper's gains
+    but for ``relay-reference``, and a linked follower 10 cm off its slot, at rest,
+    commands ``tau (-k_p e)`` (the displacement law through the velocity loop)."""
+    from resform.deployment.policy import LawPolicy, load_flight_policy
+
+    cfg = _law_flight_config(law, control_hz=30.0, law_tau=0.2)
+    pol = load_flight_policy(cfg)
+    assert isinstance(pol, LawPolicy) and (pol.law.kp, pol.law.kv) == (6.0, 0.5)
+    assert pol.law.dt == pytest.approx(1 / 30)
+    ctl = FormationController(cfg, pol)
+    ctl.att_targets[:] = False
+    pos = LEADER_START + np.array(cfg.offsets_all) + [0.0, 0.0, 1.0]
+    pos[2, 0] += 0.1
+    z = np.zeros(3)
+    out = ctl.step(pos, np.zeros_like(pos), np.ones(cfg.n_drones, bool), pos[0], z, z)
+    np.testing.assert_allclose(out.cmd[2], [-0.2 * 6.0 * 0.1, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(out.action[1, :3], out.cmd[2] / np.array(cfg.limits.v_max),
+                               atol=1e-6)
+
+
 # ------------------------------------------------------------------------------------------
 # nominal flight (shipped GAT, NatNet)
 # ------------------------------------------------------------------------------------------
@@ -384,6 +472,39 @@ def test_nominal_paper_flight(rig_factory, gat_policy: OnnxPolicy, tmp_path: Pat
     assert all(f.phase == "landed" for f in rig.fakes.values())
     out = plot_flight(log, tmp_path / "nominal.png")
     assert out.stat().st_size > 10_000
+
+
+def test_nominal_paper_flight_with_relay_reference(rig_factory) -> None:
+    """The same flight with the learning-free ``relay-reference`` (``policy.source =
+    "relay-reference"``, ``control.law_tau = 0.1`` s against the fake drones' 0.15 s).
+
+    Measured (2026-12-21, 5 flights): the linked f3-f5 mean 0.022-0.029 m, max 0.031-0.041
+    m after 2 s (the GAT on the same rig: 0.069-0.072 and 0.087-0.088). Bounds, about twice
+    that: mean < 0.06 m, < 0.08 m after 2 s of settling. The jammed f2 is not bounded here:
+    blind for seconds (its one neighbour at exactly d_c, so nothing to relay), it follows
+    its dead-reckoned leader on past the real one's turn-back and can stay inside the
+    jammer's range, at mean 0.25-1.29 m and max 0.87-3.87 m over those flights against the
+    GAT's 0.18 and 0.59 (``docs/flight.md``).
+    """
+    from resform.deployment.policy import LawPolicy
+
+    rig = rig_factory(natnet=True, mission={"duration": 9.0})
+    law = LawPolicy("relay-reference", 0.1, 1.0 / rig.cfg.control.control_hz)
+    res = rig.runtime(law, "relay-reference").run()
+    assert res.reason == "completed", res.events
+    log = read_flight_log(res.log_path)
+    assert log.header["policy"]["metadata"]["law"] == "relay-reference"
+    m = log.phase_mask("mission")
+    err, mt, att = log.err[m], log.mt[m], log.attacked[m]
+    assert np.isfinite(err).all()
+    mean = err.mean(axis=0)
+    late = err[mt >= 2.0].max(axis=0)
+    print("relay-reference: formation error mean", mean.round(3), "max after 2 s",
+          late.round(3), "max", err.max(axis=0).round(3), "attacked fraction",
+          att.mean(axis=0).round(2))
+    assert att[:, 0].mean() > 0.1 and not att[:, 1:].any()
+    assert (mean[1:] < 0.06).all() and (late[1:] < 0.08).all(), (mean, late)
+    assert res.overruns <= 0.05 * res.ticks
 
 
 # ------------------------------------------------------------------------------------------
@@ -649,17 +770,19 @@ def _fake_cli_config(tmp_path: Path, policy: str, first_ip: int) -> Path:
     return cfg_path
 
 
-@pytest.mark.parametrize("name", ["gat", "gat-dr", "gat-relay"])
+@pytest.mark.parametrize("name", ["gat", "gat-dr", "gat-relay", "relay-reference"])
 def test_fly_without_torch(tmp_path: Path, name: str) -> None:
     """``resform fly`` with a shipped policy (its shipped ``policy.onnx``; ``gat-dr``
-    carries its leader memory per drone) in a process where ``import torch`` fails:
-    observations, memory, leader path, policy and links need no torch."""
+    carries its leader memory per drone) or the learning-free ``relay-reference`` in a
+    process where ``import torch`` fails: observations, memory, relay, law, leader path,
+    policy and links need no torch."""
     import subprocess
     import sys
 
     from resform.learning.locate import shipped_policy_names
 
-    if name not in shipped_policy_names():
+    law = name == "relay-reference"
+    if not law and name not in shipped_policy_names():
         pytest.skip(f"the shipped policy {name} is not installed")
     cfg_path = _fake_cli_config(tmp_path, name, 40)
     log_path = tmp_path / "notorch.jsonl"
@@ -677,6 +800,9 @@ def test_fly_without_torch(tmp_path: Path, name: str) -> None:
     log = read_flight_log(log_path)
     assert log.summary is not None and log.summary["reason"] == "completed"
     policy = log.header["policy"]
+    if law:
+        assert policy["metadata"]["law"] == name and policy["metadata"]["memory_source"] == "relay"
+        return
     assert Path(policy["path"]).name == "policy.onnx" and policy["metadata"]["encoder"] == "gat"
 
 

@@ -31,13 +31,12 @@ from typing import Any
 import torch
 from array_api_compat import array_namespace
 
+from resform.control import laws
+from resform.control.laws import KP, KV
 from resform.simulation import memory
 from resform.simulation.core import ACTION_DIM, velocity_time_constant
 from resform.simulation.observation import Measurements, PolicyObservation
 from resform.simulation.scenario import Scenario
-
-KP = 6.0
-KV = 0.5
 
 Array = Any
 
@@ -70,7 +69,7 @@ class AccelerationController(ABC):
 
     def displacement_law(self, meas: Measurements) -> torch.Tensor:
         """Eq. controller3 on the link's data as given (blanked when jammed)."""
-        return self.leader_terms(meas) - self.kp * (meas.leader_rel - meas.offsets)
+        return laws.displacement_acceleration(meas, self.kp, self.kv)
 
 
 def reference_set(meas: Measurements) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -186,7 +185,8 @@ class PredictiveDisplacementController(AccelerationController):
     applies the law to the blanked data, exactly :class:`DisplacementController` (whose
     pull towards the offset flies it out of a jammer's range, where it gets a sample). The
     memory is per (environment, follower); :meth:`reset` clears it (a new batch of
-    episodes).
+    episodes). The law and its memory are :class:`resform.control.laws.MemoryLaw`, which
+    the flight runtime flies on NumPy.
     """
 
     name = "pred-displacement"
@@ -194,25 +194,17 @@ class PredictiveDisplacementController(AccelerationController):
     def __init__(self, scenario: Scenario, kp: float = KP, kv: float = KV) -> None:
         super().__init__(scenario, kp, kv)
         self.dt = scenario.dt
-        self.reset()
+        self.law = laws.MemoryLaw(self.name, self.tau, self.dt, kp=self.kp, kv=self.kv)
+
+    @property
+    def memory(self) -> memory.LeaderMemory | None:
+        return self.law.memory
 
     def reset(self) -> None:
-        self.memory: memory.LeaderMemory | None = None
+        self.law.reset()
 
     def acceleration(self, meas: Measurements) -> torch.Tensor:
-        self.memory = memory.update(self.memory, meas, self.dt)
-        return self.law_on_memory(meas, self.memory)
-
-    def law_on_memory(self, meas: Measurements, mem: memory.LeaderMemory,
-                      leader_acc: torch.Tensor | None = None) -> torch.Tensor:
-        """The law on the remembered leader data where jammed with a memory (its
-        acceleration ``leader_acc``, by default the remembered turn's centripetal one); on
-        what the link gives where linked or jammed before any sample."""
-        acc = memory.centripetal(mem) if leader_acc is None else leader_acc
-        law = (acc - self.kv * (meas.ego_vel - mem.vel)
-               - self.kp * (mem.rel - meas.offsets))
-        return torch.where((meas.link_up | ~mem.known).unsqueeze(-1),
-                           self.displacement_law(meas), law)
+        return self.law.acceleration(meas)
 
 
 class RelayDisplacementController(PredictiveDisplacementController):
@@ -230,10 +222,6 @@ class RelayDisplacementController(PredictiveDisplacementController):
 
     name = "relay-displacement"
 
-    def acceleration(self, meas: Measurements) -> torch.Tensor:
-        self.memory, acc = memory.relay(memory.update(self.memory, meas, self.dt), meas)
-        return self.law_on_memory(meas, self.memory, acc)
-
 
 class RelayReferenceController(RelayDisplacementController):
     """``relay-displacement`` with critically damped gains (ours, issue 14): ``k_v = 1 /
@@ -249,9 +237,8 @@ class RelayReferenceController(RelayDisplacementController):
 
     def __init__(self, scenario: Scenario, kp: float | None = None,
                  kv: float | None = None) -> None:
-        tau = velocity_time_constant(scenario)
-        super().__init__(scenario, 1.0 / (4.0 * tau * tau) if kp is None else kp,
-                         1.0 / tau if kv is None else kv)
+        kp0, kv0 = laws.critical_gains(velocity_time_constant(scenario))
+        super().__init__(scenario, kp0 if kp is None else kp, kv0 if kv is None else kv)
 
 
 CLASSICAL = {

@@ -61,7 +61,7 @@ from resform.deployment.flight_log import FlightLogWriter
 from resform.deployment.formation import FormationController, LeaderReference, PoseTracker
 from resform.deployment.hardware import Hardware
 from resform.deployment.links import DroneLink, LinkError
-from resform.deployment.policy import OnnxPolicy, resolve_policy_onnx
+from resform.deployment.policy import LawPolicy, OnnxPolicy, load_flight_policy
 from resform.deployment.pose import MocapError, PoseProvider, PoseSource, world_to_body, wrap_angle
 from resform.deployment.safety import DroneStatus, SafetyEvent, SafetyMonitor, clip_velocity
 
@@ -98,14 +98,15 @@ class FlightRuntime:
     unless it is already running), ``links`` (name -> :class:`DroneLink`, not closed by the
     runtime), ``swarm`` (a shared ``TelloSwarmSocket`` for links built from the config, not
     closed), ``pose_providers`` (rigid-body name -> provider, for ``mocap.kind =
-    "simulated"``), ``policy`` (an :class:`OnnxPolicy`).
+    "simulated"``), ``policy`` (an :class:`OnnxPolicy` or a :class:`LawPolicy`; by default
+    the one ``cfg.policy.source`` names).
     """
 
     def __init__(self, cfg: FlightConfig, *, dry_run: bool = False,
                  duration: float | None = None, pose_source: PoseSource | None = None,
                  links: Mapping[str, DroneLink] | None = None, swarm: Any = None,
                  pose_providers: Mapping[str, PoseProvider] | None = None,
-                 policy: OnnxPolicy | None = None, log_path: str | Path | None = None,
+                 policy: OnnxPolicy | LawPolicy | None = None, log_path: str | Path | None = None,
                  install_signal_handlers: bool = False, read_stdin: bool = False) -> None:
         if duration is not None:  # the rule of mission.duration
             cfg = cfg.with_(duration=checked_duration(duration))
@@ -119,7 +120,7 @@ class FlightRuntime:
         self._given_links = dict(links) if links is not None else None
         self.hardware = Hardware(cfg, swarm=swarm, pose_providers=pose_providers)
         if policy is None:
-            policy = OnnxPolicy(resolve_policy_onnx(cfg.policy.source, cfg.policy.onnx_cache))
+            policy = load_flight_policy(cfg)
         self.policy = policy
         self.controller = FormationController(cfg, policy)
         self.log_path = Path(log_path) if log_path is not None else self._default_log_path()

@@ -99,8 +99,10 @@ class AttackerConfig:
 
 @dataclass(frozen=True)
 class PolicyConfig:
-    """``source``: a shipped policy name (gat | ppo | sac), a policy or run directory, or an
-    ``.onnx`` file. ``velocity``: what the observation's velocities are, ``"mocap"``
+    """``source``: a shipped policy name (gat | gat-dr | ...), a policy or run directory, an
+    ``.onnx`` file, or a learning-free law of :data:`resform.control.laws.LAWS`
+    (``relay-reference`` | ``relay-displacement`` | ``pred-displacement`` |
+    ``displacement``). ``velocity``: what the observation's velocities are, ``"mocap"``
     (filtered finite differences of the poses) or ``"command"`` (the last world velocity
     command, as the paper's real flight did). ``hold_ticks``: run the policy every k-th
     tick and hold its action in between (1: every tick)."""
@@ -135,13 +137,16 @@ class LimitsConfig:
 class ControlConfig:
     """Gains of the non-learned parts: the leader's tracking law ``v = v*_1 + leader_kp
     (p*_1 - p_1)``, position hold ``v = hold_kp (p_hold - p)``, heading hold ``yaw_rate =
-    -yaw_kp wrap(yaw - yaw_hold)`` and the velocity estimate's low-pass time constant."""
+    -yaw_kp wrap(yaw - yaw_hold)`` and the velocity estimate's low-pass time constant.
+    ``law_tau``: the drones' velocity-loop time constant (s) a learning-free law assumes
+    (``policy.source`` a law); 0.1 s is the simulator's point mass."""
 
     control_hz: float = 30.0
     leader_kp: float = 1.5
     hold_kp: float = 1.5
     yaw_kp: float = 1.0
     velocity_filter_tau: float = 0.05
+    law_tau: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -280,6 +285,7 @@ class _Control(Table):
     hold_kp: Gain = UNSET
     yaw_kp: Annotated[schema.NonNegative, Field(le=20.0)] = UNSET
     velocity_filter_tau: Annotated[schema.NonNegative, Field(le=1.0)] = UNSET
+    law_tau: Annotated[schema.Positive, Field(le=2.0)] = UNSET
 
 
 class _Limits(Table):

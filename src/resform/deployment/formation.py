@@ -20,7 +20,10 @@ no clocks, no safety state, so each part is unit-tested alone (``tests/test_flig
   neighbourhood with fewer drones in range -- then the policy (one batch of all followers);
   ``action[:3] * v_max`` (the training ``v_max`` from the ONNX metadata) is the world
   velocity command, clipped per axis to ``limits.v_max``. The policy's yaw channel is not
-  flown (the runtime holds each heading instead).
+  flown (the runtime holds each heading instead). With a learning-free law
+  (:class:`~resform.deployment.policy.LawPolicy`, ``policy.source = "relay-reference"``,
+  ...) the same measurements go to the law every tick instead, and its velocity command,
+  clipped the same way, is flown.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ import array_api_compat.numpy as xnp
 import numpy as np
 
 from resform.deployment.flight_config import FlightConfig
-from resform.deployment.policy import OnnxPolicy
+from resform.deployment.policy import LawPolicy, OnnxPolicy
 from resform.deployment.pose import Pose
 from resform.deployment.safety import clip_velocity
 from resform.simulation import memory as leader_memory
@@ -202,9 +205,10 @@ class FormationController:
     neighbour). The observation is built by ``resform.simulation.observation`` (batch 1).
     """
 
-    def __init__(self, cfg: FlightConfig, policy: OnnxPolicy) -> None:
+    def __init__(self, cfg: FlightConfig, policy: OnnxPolicy | LawPolicy) -> None:
         self.cfg = cfg
         self.policy = policy
+        self.law = policy if isinstance(policy, LawPolicy) else None
         n = cfg.n_drones
         self.n = n
         self.f = n - 1
@@ -246,6 +250,8 @@ class FormationController:
         self._held = None
         self._calls = 0
         self.memory = None
+        if self.law is not None:
+            self.law.reset()
 
     def attacked(self, pos: np.ndarray) -> np.ndarray:
         """``[F]`` bool: follower jammed by a virtual attacker (on its measured position)."""
@@ -278,6 +284,8 @@ class FormationController:
         meas = measure(pos_t, vel_t, acc_t, link_up, self.offsets_all, self.cfg.comm_range,
                        self.n_meas, self_mask=self.self_mask)
         obs = policy_observation(meas, dual_mode=self.cfg.policy.dual_mode)
+        if self.law is not None:
+            return self._law_step(pos, ref_p, ref_v, meas, obs, attacked_t[0], link_up[0])
         self_obs = obs.self_obs
         if getattr(self.policy, "memory", False):
             self.memory = leader_memory.remember(self.memory, meas, self.dt,
@@ -298,3 +306,19 @@ class FormationController:
         cmd[1:] = clip_velocity(action[:, :3].astype(float) * self.policy.v_max, self.v_max)
         return FormationOutput(cmd, attacked_t[0], link_up[0], action,
                                self_obs, self._nbr.copy(), self._mask.copy())
+
+    def _law_step(self, pos: np.ndarray, ref_p: np.ndarray, ref_v: np.ndarray, meas: Any,
+                  obs: Any, attacked: np.ndarray, link_up: np.ndarray) -> FormationOutput:
+        """The tick of a learning-free law: its velocity command on this tick's
+        measurements (every tick; the law carries its own memory)."""
+        assert self.law is not None
+        cmd = np.zeros((self.n, 3))
+        cmd[0] = self.leader_command(pos[0], ref_p, ref_v)
+        cmd[1:] = clip_velocity(np.asarray(self.law.velocity_command(meas)[0], dtype=float),
+                                self.v_max)
+        action = np.zeros((self.f, 4), np.float32)
+        action[:, :3] = cmd[1:] / self.v_max  # in [-1, 1] of the runtime's limits
+        self._nbr[:, :self.n_meas] = obs.nbr_obs[0]
+        self._mask[:, :self.n_meas] = obs.nbr_mask[0]
+        return FormationOutput(cmd, attacked, link_up, action, obs.self_obs[0],
+                               self._nbr.copy(), self._mask.copy())

@@ -1,9 +1,12 @@
-"""The flown policy: the exported actor (``resform export``) under onnxruntime, and how a
-policy name becomes an ``.onnx`` file without torch.
+"""The flown policy: the exported actor (``resform export``) under onnxruntime, or a
+learning-free law of :mod:`resform.control.laws`, and how ``policy.source`` becomes one
+without torch.
 
 :func:`resolve_policy_onnx` finds the file (a shipped policy's ``policy.onnx`` when it was
 exported from exactly its weights, else a cached export, which needs torch);
-:class:`OnnxPolicy` runs it, one batch of all followers per decision.
+:class:`OnnxPolicy` runs it, one batch of all followers per decision. :class:`LawPolicy`
+flies a law (``policy.source = "relay-reference"``, ...) on the same measurements, with
+its leader memory; :func:`load_flight_policy` picks one for a flight config.
 """
 
 from __future__ import annotations
@@ -13,9 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
+from resform.control.laws import LAWS, MemoryLaw
 from resform.deployment.errors import FlightError
+from resform.deployment.flight_config import FlightConfig
 
-__all__ = ["OnnxPolicy", "resolve_policy_onnx"]
+__all__ = ["LawPolicy", "OnnxPolicy", "load_flight_policy", "resolve_policy_onnx"]
 
 
 def _onnx_matches(path: Path, weights_sha256: str) -> bool:
@@ -116,3 +121,44 @@ class OnnxPolicy:
             "self_obs": np.ascontiguousarray(self_obs, dtype=np.float32),
             "nbr_obs": np.ascontiguousarray(nbr_obs, dtype=np.float32),
             "nbr_mask": np.ascontiguousarray(nbr_mask, dtype=bool)})[0]
+
+
+class LawPolicy:
+    """A learning-free law of :data:`resform.control.laws.LAWS` in place of a learned
+    policy: :class:`~resform.control.laws.MemoryLaw`, the very code the simulator's
+    controllers run, on NumPy. The runtime calls :meth:`velocity_command` every tick with
+    the tick's measurements (the law dead-reckons its leader memory over ``dt``, and with
+    a relay takes the neighbours' estimates); ``hold_ticks`` does not apply.
+
+    ``tau``: the drones' velocity-loop time constant the law assumes (``control.law_tau``);
+    ``n_max``: the neighbours sensed (the simulator's default buffer).
+    """
+
+    n_max = 6
+    memory = False  # the law keeps its own memory; the runtime appends no memory columns
+    leader_acc = False
+    self_dim = 10
+
+    def __init__(self, name: str, tau: float, dt: float) -> None:
+        self.law = MemoryLaw(name, tau, dt)
+        self.name = name
+        self.path = Path(name)
+        self.metadata: dict[str, str] = {
+            "law": name, "tau": repr(self.law.tau), "kp": repr(self.law.kp),
+            "kv": repr(self.law.kv), "memory_source": self.law.spec.memory or "none"}
+
+    def reset(self) -> None:
+        self.law.reset()
+
+    def velocity_command(self, meas) -> np.ndarray:  # noqa: ANN001 - Measurements on NumPy
+        """``[B, F, 3]`` world velocity command (m/s, before the runtime's limits)."""
+        return self.law.velocity_command(meas)
+
+
+def load_flight_policy(cfg: FlightConfig) -> OnnxPolicy | LawPolicy:
+    """The policy a flight config names: a law of :data:`~resform.control.laws.LAWS`
+    (``control.law_tau``, ticked at ``control.control_hz``) or an ONNX policy
+    (:func:`resolve_policy_onnx`)."""
+    if cfg.policy.source in LAWS:
+        return LawPolicy(cfg.policy.source, cfg.control.law_tau, 1.0 / cfg.control.control_hz)
+    return OnnxPolicy(resolve_policy_onnx(cfg.policy.source, cfg.policy.onnx_cache))
