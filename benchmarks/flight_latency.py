@@ -15,7 +15,8 @@ the poses to the commands being ready), of the whole tick including the log reco
 the share of the observation code and of onnxruntime (timed in isolation on the same
 inputs).
 
-    python benchmarks/flight_latency.py [--ticks 5000] [--policy gat|PATH.onnx|relay-reference] [--json FILE]
+    python benchmarks/flight_latency.py [--ticks 5000] [--policy gat|PATH.onnx|relay-reference]
+                                         [--json FILE]
 """
 
 from __future__ import annotations
@@ -49,10 +50,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", help="write {p50_ms, p99_ms, ...} here")
     args = ap.parse_args(argv)
 
+    from resform.control.laws import LAWS
     from resform.deployment.flight import FlightRuntime
     from resform.deployment.flight_config import load_flight_config
     from resform.deployment.flight_log import FlightLogWriter
-    from resform.control.laws import LAWS
     from resform.deployment.policy import LawPolicy, OnnxPolicy, resolve_policy_onnx
     from resform.deployment.pose import Pose, PoseSource
     from resform.deployment.safety import DroneStatus

@@ -169,3 +169,89 @@ def test_the_reference_law_is_critically_damped_and_commands_an_absolute_velocit
         torch.testing.assert_close(got, torch.cat([want, torch.zeros(1)]))
     with pytest.raises(ValueError, match="residual_law"):
         Actor("flatten", 3, 16, residual=0.1, residual_law="bogus")
+
+
+def _relay_reference_actor(scen, **kw) -> Actor:  # noqa: ANN001
+    actor = Actor("gat", scen.n_max, 16, normalize=True, residual=0.02, fuse="estimate",
+                  memory=True, memory_fuse="gate", leader_acc=True, residual_law="reference",
+                  tau=scen.dynamics.tau, v_max=scen.dynamics.v_max, **kw)
+    _zero_correction(actor)
+    return actor.eval()
+
+
+def test_law_refresh_with_no_correction_is_the_classical_law_at_every_step():
+    """Known answer (``PPOConfig.law_refresh``): the correction zeroed, a decision every 5
+    steps, the refreshed controller commands at every step the law on that step's
+    measurements, so it flies the unattacked Circle exactly as ``relay-reference`` does;
+    held for the 5 steps instead, the same law is several times less precise."""
+    from resform.control.classical import RelayReferenceController
+    from resform.evaluation.rollout import run_episodes
+    from resform.learning.policies import PolicyController
+
+    scen = load_scenario("circle-no-attack").with_(episode_steps=300)
+    ref = run_episodes(scen, RelayReferenceController(scen), "ref", episodes=2).summary()
+    errs = {}
+    for refresh in (True, False):
+        ctl = PolicyController(_relay_reference_actor(scen), "law", decision_period=5,
+                               dt=scen.dt, memory_source="relay", law_refresh=refresh)
+        errs[refresh] = run_episodes(scen, ctl, "law", episodes=2).summary()["formation_error"]
+    assert abs(errs[True] - ref["formation_error"]) < 1e-4, (errs, ref["formation_error"])
+    assert errs[False] > 3 * errs[True], errs
+
+
+def test_law_on_observation_reads_the_link_then_the_memory():
+    """The refreshed law's leader data: o1's link fields on a linked row, the memory's on
+    a jammed row with a sample, the blanked fields on a jammed row without one."""
+    from resform.learning.networks import reference_action
+
+    scen = load_scenario("circle-no-attack")
+    actor = _relay_reference_actor(scen)
+    x = torch.randn(3, 20)
+    x[:, 9] = torch.tensor([1.0, 0.0, 0.0])
+    x[1:, 3:9] = 0.0
+    x[:, 16] = torch.tensor([0.0, 0.3, 1.0])  # age feature: fresh, remembered, none
+    with torch.no_grad():
+        got = actor.law_on_observation(x)
+    fields = torch.stack([x[0, 3:9], x[1, 10:16], x[2, 3:9]])
+    want = reference_action(x[:, 0:3], fields, actor.law, x[:, 17:20])
+    torch.testing.assert_close(got, want)
+    with pytest.raises(ValueError, match="residual"):
+        Actor("flatten", 3, 16).law_on_observation(x[:, :10])
+
+
+def test_law_refresh_trains_and_travels_to_evaluation_and_flight(tmp_path):
+    """``law_refresh`` is checked (it needs a residual), recorded in ``meta.json`` and the
+    ONNX metadata, taken up by the evaluation controller, and refused by the flight runtime
+    with ``hold_ticks > 1`` (where only the whole policy's every-tick run refreshes it)."""
+    pytest.importorskip("onnxruntime")
+    from dataclasses import replace
+
+    from pydantic import ValidationError
+
+    from resform.deployment.errors import FlightError
+    from resform.deployment.export import export_onnx, onnx_metadata
+    from resform.deployment.flight_config import load_flight_config
+    from resform.deployment.formation import FormationController
+    from resform.deployment.policy import OnnxPolicy
+    from resform.learning.config import PPOConfig
+    from resform.learning.policies import load_policy_controller
+    from resform.learning.ppo import train_ppo
+
+    with pytest.raises(ValidationError, match="law_refresh"):
+        PPOConfig(scenario="circle", law_refresh=True)
+    cfg = PPOConfig(scenario="circle", encoder="gat", fuse="estimate", aux_coef=1.0,
+                    memory=True, memory_fuse="gate", memory_source="relay", leader_acc=True,
+                    residual=0.02, residual_law="reference", law_refresh=True,
+                    total_steps=96, n_envs=2, horizon=8, sim="eager", batch_size=32,
+                    epochs=1, hidden=16, seed=0)
+    run = tmp_path / "run"
+    train_ppo(cfg, run, progress=False)
+    ctl = load_policy_controller("mine", load_scenario("circle"), run)
+    assert ctl.law_refresh and ctl.decision_period == 5
+    path = export_onnx(run, tmp_path / "p.onnx")
+    assert onnx_metadata(path)["law_refresh"] == "1"
+    flight = load_flight_config("paper_flight")
+    FormationController(flight, OnnxPolicy(path))  # hold_ticks = 1: the policy every tick
+    held = flight.with_(policy=replace(flight.policy, hold_ticks=2))
+    with pytest.raises(FlightError, match="hold_ticks"):
+        FormationController(held, OnnxPolicy(path))

@@ -71,6 +71,7 @@ def export_onnx(policy: str | Path, out: str | Path, opset: int = 18) -> Path:
             "memory": meta.get("memory", "0"), "memory_fuse": meta.get("memory_fuse", "trunk"),
             "memory_source": meta.get("memory_source", "own"),
             "leader_acc": meta.get("leader_acc", "0"),
+            "law_refresh": meta.get("law_refresh", "0"),
             "v_max": meta.get("v_max", str(dyn.v_max)),
             "yaw_rate_max": meta.get("yaw_rate_max", str(dyn.yaw_rate_max)),
             "layout": LAYOUT_VERSION, "source": str(policy),

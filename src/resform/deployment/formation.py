@@ -36,6 +36,7 @@ from typing import Any
 import array_api_compat.numpy as xnp
 import numpy as np
 
+from resform.deployment.errors import FlightError
 from resform.deployment.flight_config import FlightConfig
 from resform.deployment.policy import LawPolicy, OnnxPolicy
 from resform.deployment.pose import Pose
@@ -209,6 +210,13 @@ class FormationController:
         self.cfg = cfg
         self.policy = policy
         self.law = policy if isinstance(policy, LawPolicy) else None
+        meta = getattr(policy, "metadata", {})
+        if meta.get("law_refresh", "0") == "1" and cfg.policy.hold_ticks > 1:
+            # its law part must follow every tick; with hold_ticks = 1 the whole policy does
+            raise FlightError(f"policy {meta.get('source', '')!r} refreshes its law between "
+                              "decisions (law_refresh), which the runtime does by running it "
+                              f"every tick: set policy.hold_ticks = 1, not "
+                              f"{cfg.policy.hold_ticks}")
         n = cfg.n_drones
         self.n = n
         self.f = n - 1

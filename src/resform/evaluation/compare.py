@@ -21,7 +21,9 @@ The protocol, all of it here:
    ``gat-relay-acc-res02-tilt30`` ``gat-relay-tilt30`` / ``gat-relay-res02-tilt30`` with the
    leader acceleration in o1 (``PPOConfig.leader_acc``), and ``gat-relay-acc-dr`` /
    ``gat-relay-acc-res02-dr`` their partners on ``train-dr``, ``gat-relay-ref-dr``
-   ``gat-relay-acc-res02-dr`` on the velocity-reference law (``PPOConfig.residual_law``).
+   ``gat-relay-acc-res02-dr`` on the velocity-reference law (``PPOConfig.residual_law``),
+   and ``gat-relay-ref-fresh-dr`` that with its law refreshed between decisions
+   (``PPOConfig.law_refresh``).
    Beside them, rows that use no reinforcement learning: ``est-<encoder>`` (the
    displacement law on a link estimator fitted by regression,
    ``resform.learning.estimator``, one fit per seed, its one recipe untuned) and the
@@ -185,6 +187,15 @@ VARIANTS: dict[str, dict[str, Any]] = {
                          "memory": True, "memory_fuse": "gate", "memory_source": "relay",
                          "leader_acc": True, "residual": 0.02, "residual_law": "reference",
                          "scenario": "train-dr", "sim": "eager"},
+    # after gat-relay-ref-dr's zeroed correction still flew the unattacked Circle at 0.034 m
+    # against relay-reference's 0.004: the law held over the 5-step decision costs that.
+    # PPOConfig.law_refresh lets the law part follow every simulator step, the correction
+    # held; differs from gat-relay-ref-dr in law_refresh only
+    "gat-relay-ref-fresh-dr": {"algo": "ppo", "encoder": "gat", "fuse": "estimate",
+                               "aux_coef": 1.0, "memory": True, "memory_fuse": "gate",
+                               "memory_source": "relay", "leader_acc": True, "residual": 0.02,
+                               "residual_law": "reference", "law_refresh": True,
+                               "scenario": "train-dr", "sim": "eager"},
 }
 #: The displacement law on a link estimator fitted by regression, one per encoder.
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",

@@ -158,6 +158,11 @@ class PPOConfig(_Config):
         "reference (ours, issue 14: v_1 + tau a_1 - e_i / (4 tau), critically damped, an "
         "absolute velocity command that exploration noise does not random-walk; "
         "resform.learning.networks.reference_action)")
+    law_refresh: bool = _f(False, "residual actors (ours, issue 14): between two decisions "
+                           "the law part of the held action follows the measurements at "
+                           "every simulator step; the executed action is the held one plus "
+                           "the law's change since the decision (Actor.law_on_observation), "
+                           "the learned correction and the exploration noise stay held")
     reward_error: Literal["squared", "linear"] = _f(
         "squared", "the formation term of the reward: squared, the paper's -e_i^2 / T_max; "
         "linear (ours, issue 14): -e_i / T_max, so that a follower metres off (a blackout, "
@@ -180,6 +185,9 @@ class PPOConfig(_Config):
         if self.leader_acc and not self.memory:
             raise ValueError("config field 'leader_acc': its columns come after the leader "
                              "memory's, so it needs memory = true")
+        if self.law_refresh and not self.residual > 0:
+            raise ValueError("config field 'law_refresh': refreshes the residual actor's law, "
+                             f"so it needs residual > 0 (residual is {self.residual})")
         if self.memory_fuse == "gate" and not (self.memory and self.fuse == "estimate"):
             raise ValueError("config field 'memory_fuse': 'gate' blends the leader memory "
                              "into the link estimate, so it needs memory = true and fuse = "

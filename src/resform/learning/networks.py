@@ -428,6 +428,23 @@ class Actor(nn.Module):
         base = RESIDUAL_LAWS[self.residual_law](self_obs[..., 0:3], link, self.law, acc)
         return (base + self.residual * torch.tanh(out)).clamp(-1.0, 1.0)
 
+    def law_on_observation(self, self_obs: torch.Tensor) -> torch.Tensor:
+        """The residual's law on o1's own leader data, without the network
+        (``PPOConfig.law_refresh``): the link fields where linked; with ``memory``, the
+        remembered (or relayed) fields where jammed after a sample; else the blanked fields.
+
+        Shapes: self_obs ``[..., D]`` (raw, as fed to :meth:`forward`) -> ``[..., 4]``."""
+        if self.residual <= 0:
+            raise ValueError("law_on_observation: not a residual actor (residual = 0)")
+        link = self_obs[..., LINK_FIELDS]
+        if self.net.memory:
+            remembered = self_obs[..., MEMORY_COLUMNS.start:MEMORY_AGE]
+            jammed = self_obs[..., LINK_FLAG:LINK_FLAG + 1] < 0.5
+            known = self_obs[..., MEMORY_AGE:MEMORY_AGE + 1] < 1.0
+            link = torch.where(jammed & known, remembered, link)
+        acc = self_obs[..., ACC_COLUMNS] if self.net.leader_acc else None
+        return RESIDUAL_LAWS[self.residual_law](self_obs[..., 0:3], link, self.law, acc)
+
 
 class Critic(nn.Module):
     """State-value function with the actor's trunk shape and one output."""

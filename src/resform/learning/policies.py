@@ -103,11 +103,15 @@ class PolicyController:
     follower): updated at every call (one simulator step ``dt``; ``memory_source`` as the
     policy was trained, ``"relay"`` adding the neighbours' relayed estimates), emptied by
     :meth:`reset`, as the trainer does.
+
+    ``law_refresh`` (``PPOConfig.law_refresh``, a residual actor): between decisions the
+    held action's law part follows each call's observation
+    (:meth:`~resform.learning.networks.Actor.law_on_observation`), as in training.
     """
 
     def __init__(self, actor: Actor, name: str = "policy", decision_period: int = 1,
                  n_max: int | None = None, dt: float | None = None,
-                 memory_source: str = "own") -> None:
+                 memory_source: str = "own", law_refresh: bool = False) -> None:
         self.actor = actor
         self.name = name
         self.decision_period = max(1, int(decision_period))
@@ -118,11 +122,13 @@ class PolicyController:
                              "control step dt")
         self.dt = dt
         self.memory_source = memory_source
+        self.law_refresh = bool(law_refresh)
         self.reset()
 
     def reset(self) -> None:
         self._calls = 0
         self._held: torch.Tensor | None = None
+        self._law0: torch.Tensor | None = None
         self.memory: leader_memory.LeaderMemory | None = None
 
     @torch.no_grad()
@@ -141,7 +147,15 @@ class PolicyController:
             if self.n_max is not None:
                 nbr, mask = fit_neighbour_buffer(nbr, mask, self.n_max)
             self._held = self.actor(self_obs, nbr, mask)
+            self._calls += 1
+            if self.law_refresh:
+                self._law0 = self.actor.law_on_observation(self_obs)
+            return self._held
         self._calls += 1
+        if self.law_refresh:
+            assert self._law0 is not None
+            return (self._held + self.actor.law_on_observation(self_obs) - self._law0
+                    ).clamp(-1.0, 1.0)
         return self._held
 
 
@@ -154,4 +168,5 @@ def load_policy_controller(name: str, scenario: Scenario,
     actor, meta = load_actor(policy_dir if policy_dir is not None else name)
     return PolicyController(actor, name, int(meta.get("decision_period", "1")),
                             n_max=int(meta["n_max"]), dt=scenario.dt,
-                            memory_source=meta.get("memory_source", "own"))
+                            memory_source=meta.get("memory_source", "own"),
+                            law_refresh=meta.get("law_refresh", "0") == "1")

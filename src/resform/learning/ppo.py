@@ -437,9 +437,19 @@ class Trainer:
                 buf["aux_mask"][t] = aux_mask.reshape(n, M)
             # The action is held for decision_period simulator steps (ML-Agents'
             # DecisionRequester); the rewards in between add up to this decision's reward.
+            # With law_refresh its law part follows each step's measurements (a fixed part
+            # of the environment: the sampled action and its log-probability are unchanged).
+            if cfg.law_refresh:
+                with torch.inference_mode():
+                    law0 = self.actor.law_on_observation(obs.self_obs)
             r_sum = torch.zeros(B, F)
-            for _ in range(dp):
-                self.out = self.step_fn(self.params, self.out.state, action)
+            for k in range(dp):
+                executed = action
+                if cfg.law_refresh and k > 0:
+                    with torch.inference_mode():
+                        executed = action + self.actor.law_on_observation(
+                            self._obs().self_obs) - law0
+                self.out = self.step_fn(self.params, self.out.state, executed)
                 self._remember()
                 r = self.out.reward
                 err = self.out.metrics["formation_error"]
@@ -541,6 +551,7 @@ class Trainer:
                 "memory_fuse": self.cfg.memory_fuse, "memory_source": self.cfg.memory_source,
                 "leader_acc": str(int(self.cfg.leader_acc)),
                 "residual": str(self.cfg.residual), "residual_law": self.cfg.residual_law,
+                "law_refresh": str(int(self.cfg.law_refresh)),
                 "decision_period": str(self.cfg.decision_period),
                 "normalize": str(int(self.cfg.normalize)),
                 "v_max": str(self.params.scenario.dynamics.v_max),
