@@ -255,3 +255,31 @@ def test_law_refresh_trains_and_travels_to_evaluation_and_flight(tmp_path):
     held = flight.with_(policy=replace(flight.policy, hold_ticks=2))
     with pytest.raises(FlightError, match="hold_ticks"):
         FormationController(held, OnnxPolicy(path))
+
+
+def test_residual_source_memory_puts_the_law_on_the_relayed_memory():
+    """Known answer (``residual_source = "memory"``): the correction zeroed, the action is
+    the law on o1's own leader data (:meth:`Actor.law_on_observation`: the link's, else the
+    memory's), whatever the link readout estimates; it needs the memory."""
+    from pydantic import ValidationError
+
+    from resform.learning.config import PPOConfig
+
+    scen = load_scenario("circle-no-attack")
+    actor = _relay_reference_actor(scen, residual_source="memory")
+    with torch.no_grad():
+        actor.net.link_readout.bias.fill_(5.0)  # a wild estimate the law must not read
+    x = torch.randn(4, 20)
+    x[:, 9] = torch.tensor([1.0, 0.0, 0.0, 0.0])
+    x[1:, 3:9] = 0.0
+    x[:, 16] = torch.tensor([0.0, 0.2, 0.6, 1.0])
+    nbr, mask = torch.randn(4, scen.n_max, 6), torch.ones(4, scen.n_max, dtype=torch.bool)
+    with torch.no_grad():
+        torch.testing.assert_close(actor(x, nbr, mask), actor.law_on_observation(x))
+        estimated = _relay_reference_actor(scen)
+        estimated.net.link_readout.bias.fill_(5.0)
+        assert float((estimated(x, nbr, mask) - actor(x, nbr, mask)).abs().max()) > 0.01
+    with pytest.raises(ValueError, match="memory"):
+        Actor("gat", 3, 16, residual=0.1, residual_source="memory")
+    with pytest.raises(ValidationError, match="residual_source"):
+        PPOConfig(scenario="circle", residual=0.02, residual_source="memory")

@@ -22,8 +22,9 @@ The protocol, all of it here:
    leader acceleration in o1 (``PPOConfig.leader_acc``), and ``gat-relay-acc-dr`` /
    ``gat-relay-acc-res02-dr`` their partners on ``train-dr``, ``gat-relay-ref-dr``
    ``gat-relay-acc-res02-dr`` on the velocity-reference law (``PPOConfig.residual_law``),
-   and ``gat-relay-ref-fresh-dr`` that with its law refreshed between decisions
-   (``PPOConfig.law_refresh``).
+   ``gat-relay-ref-fresh-dr`` that with its law refreshed between decisions
+   (``PPOConfig.law_refresh``), and ``gat-relay-ref-mem-fresh-dr`` that with the law on
+   the relayed memory (``PPOConfig.residual_source``).
    Beside them, rows that use no reinforcement learning: ``est-<encoder>`` (the
    displacement law on a link estimator fitted by regression,
    ``resform.learning.estimator``, one fit per seed, its one recipe untuned) and the
@@ -196,6 +197,16 @@ VARIANTS: dict[str, dict[str, Any]] = {
                                "memory_source": "relay", "leader_acc": True, "residual": 0.02,
                                "residual_law": "reference", "law_refresh": True,
                                "scenario": "train-dr", "sim": "eager"},
+    # after the refreshed, zeroed gat-dr still trailed relay-reference on validation (0.151
+    # against 0.129), most where jammed followers fly on the learned link estimate
+    # (scripts/residual_decomposition.py): the law on the relayed memory, relay-reference's,
+    # the network a correction only; differs from gat-relay-ref-fresh-dr in that only
+    "gat-relay-ref-mem-fresh-dr": {"algo": "ppo", "encoder": "gat", "fuse": "estimate",
+                                   "aux_coef": 1.0, "memory": True, "memory_fuse": "gate",
+                                   "memory_source": "relay", "leader_acc": True,
+                                   "residual": 0.02, "residual_law": "reference",
+                                   "residual_source": "memory", "law_refresh": True,
+                                   "scenario": "train-dr", "sim": "eager"},
 }
 #: The displacement law on a link estimator fitted by regression, one per encoder.
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",

@@ -158,6 +158,11 @@ class PPOConfig(_Config):
         "reference (ours, issue 14: v_1 + tau a_1 - e_i / (4 tau), critically damped, an "
         "absolute velocity command that exploration noise does not random-walk; "
         "resform.learning.networks.reference_action)")
+    residual_source: Literal["estimate", "memory"] = _f(
+        "estimate", "where the residual actor's law reads a jammed follower's leader data "
+        "(with residual > 0): estimate (the link fields the trunk acts on: with fuse = "
+        "estimate, the link readout's) | memory (ours, issue 14; needs memory = true: the "
+        "remembered or relayed fields, relay-reference's; the network then only corrects)")
     law_refresh: bool = _f(False, "residual actors (ours, issue 14): between two decisions "
                            "the law part of the held action follows the measurements at "
                            "every simulator step; the executed action is the held one plus "
@@ -185,6 +190,9 @@ class PPOConfig(_Config):
         if self.leader_acc and not self.memory:
             raise ValueError("config field 'leader_acc': its columns come after the leader "
                              "memory's, so it needs memory = true")
+        if self.residual_source == "memory" and not (self.memory and self.residual > 0):
+            raise ValueError("config field 'residual_source': 'memory' puts the residual law on "
+                             "the leader memory, so it needs memory = true and residual > 0")
         if self.law_refresh and not self.residual > 0:
             raise ValueError("config field 'law_refresh': refreshes the residual actor's law, "
                              f"so it needs residual > 0 (residual is {self.residual})")

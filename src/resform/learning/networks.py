@@ -384,6 +384,9 @@ def reference_action(ego_vel: torch.Tensor, link: torch.Tensor, law: torch.Tenso
 
 #: The laws a residual actor can build on (``PPOConfig.residual_law``).
 RESIDUAL_LAWS = {"displacement": displacement_action, "reference": reference_action}
+#: Where a residual actor's law reads a jammed follower's leader data
+#: (``PPOConfig.residual_source``).
+RESIDUAL_SOURCES = ("estimate", "memory")
 
 
 class Actor(nn.Module):
@@ -404,9 +407,13 @@ class Actor(nn.Module):
     def __init__(self, encoder: str, n_max: int, hidden: int = 256,
                  init_log_std: float = math.log(1.0 / 3.0), normalize: bool = False,
                  residual: float = 0.0, tau: float = 0.1, v_max: float = 3.0,
-                 residual_law: str = "displacement", **net_options: Any) -> None:
+                 residual_law: str = "displacement", residual_source: str = "estimate",
+                 **net_options: Any) -> None:
         """``net_options``: the :class:`EncodedMLP` options (``fuse``, ``memory``,
-        ``memory_fuse``, ``leader_acc``)."""
+        ``memory_fuse``, ``leader_acc``). ``residual_source`` (``PPOConfig``): where the
+        law reads a jammed follower's leader data, ``"estimate"`` (the link fields the
+        trunk acts on) or ``"memory"`` (:meth:`law_on_observation`, the remembered or
+        relayed fields, as ``relay-reference``)."""
         super().__init__()
         self.net = EncodedMLP(encoder, n_max, ACTION_DIM, hidden, normalize, **net_options)
         self.log_std = nn.Parameter(torch.full((ACTION_DIM,), float(init_log_std)))
@@ -415,6 +422,12 @@ class Actor(nn.Module):
             raise ValueError(f"residual_law must be one of {tuple(RESIDUAL_LAWS)}, "
                              f"not {residual_law!r}")
         self.residual_law = residual_law
+        if residual_source not in RESIDUAL_SOURCES:
+            raise ValueError(f"residual_source must be one of {RESIDUAL_SOURCES}, "
+                             f"not {residual_source!r}")
+        if residual_source == "memory" and not self.net.memory:
+            raise ValueError("residual_source 'memory' needs the leader memory (memory = true)")
+        self.residual_source = residual_source
         if self.residual > 0:
             self.register_buffer("law", torch.tensor([tau, v_max, KP, KV]))
 
@@ -423,9 +436,13 @@ class Actor(nn.Module):
         """The deterministic (mean) action ``[..., 4]`` in [-1, 1]."""
         if self.residual <= 0:
             return torch.tanh(self.net(self_obs, nbr, mask))
-        out, link = self.net(self_obs, nbr, mask, with_link=True)
-        acc = self_obs[..., ACC_COLUMNS] if self.net.leader_acc else None
-        base = RESIDUAL_LAWS[self.residual_law](self_obs[..., 0:3], link, self.law, acc)
+        if self.residual_source == "memory":
+            out = self.net(self_obs, nbr, mask)
+            base = self.law_on_observation(self_obs)
+        else:
+            out, link = self.net(self_obs, nbr, mask, with_link=True)
+            acc = self_obs[..., ACC_COLUMNS] if self.net.leader_acc else None
+            base = RESIDUAL_LAWS[self.residual_law](self_obs[..., 0:3], link, self.law, acc)
         return (base + self.residual * torch.tanh(out)).clamp(-1.0, 1.0)
 
     def law_on_observation(self, self_obs: torch.Tensor) -> torch.Tensor:

@@ -41,7 +41,8 @@ def load_actor(name_or_dir: str | Path) -> tuple[Actor, dict[str, str]]:
                       memory_fuse=meta.get("memory_fuse", "trunk"),
                       leader_acc=meta.get("leader_acc", "0") == "1",
                       residual=float(meta.get("residual", "0")),
-                      residual_law=meta.get("residual_law", "displacement"))
+                      residual_law=meta.get("residual_law", "displacement"),
+                      residual_source=meta.get("residual_source", "estimate"))
         actor.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("actor.")})
     except (KeyError, RuntimeError, ValueError) as exc:
         raise CheckpointError(f"{path}: weights do not match a resform actor: {exc}") from exc

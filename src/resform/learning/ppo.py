@@ -551,6 +551,7 @@ class Trainer:
                 "memory_fuse": self.cfg.memory_fuse, "memory_source": self.cfg.memory_source,
                 "leader_acc": str(int(self.cfg.leader_acc)),
                 "residual": str(self.cfg.residual), "residual_law": self.cfg.residual_law,
+                "residual_source": self.cfg.residual_source,
                 "law_refresh": str(int(self.cfg.law_refresh)),
                 "decision_period": str(self.cfg.decision_period),
                 "normalize": str(int(self.cfg.normalize)),
@@ -658,6 +659,7 @@ def build_trainer(cfg: PPOConfig) -> Trainer:
     # the residual law's constants are the first member's (a pool's drone models may differ)
     actor = Actor(cfg.encoder, n_max, cfg.hidden, cfg.init_log_std, cfg.normalize,
                   residual=cfg.residual, residual_law=cfg.residual_law,
+                  residual_source=cfg.residual_source,
                   tau=velocity_time_constant(scen),
                   v_max=scen.dynamics.v_max, fuse=cfg.fuse, memory=cfg.memory,
                   memory_fuse=cfg.memory_fuse, leader_acc=cfg.leader_acc)
