@@ -353,12 +353,15 @@ class Trainer:
         after them when ``cfg.leader_acc`` (``[B, F, 20]``)."""
         obs = self.out.obs
         nbr, mask = self._fit(obs.nbr_obs, obs.nbr_mask)
-        obs = obs._replace(nbr_obs=nbr, nbr_mask=mask)
+        return obs._replace(self_obs=self._self_obs(), nbr_obs=nbr, nbr_mask=mask)
+
+    def _self_obs(self) -> torch.Tensor:
+        """o1 of :meth:`_obs` alone (what ``law_refresh`` reads between decisions)."""
+        self_obs = self.out.obs.self_obs
         if not self.cfg.memory:
-            return obs
-        offsets = self.params.offsets_all[1:]
-        return obs._replace(self_obs=leader_memory.with_memory(obs.self_obs, self.memory,
-                                                               offsets, self.memory_acc))
+            return self_obs
+        return leader_memory.with_memory(self_obs, self.memory, self.params.offsets_all[1:],
+                                         self.memory_acc)
 
     def _end_episodes(self, done: torch.Tensor) -> None:
         """Log the finished episodes of the envs ``done`` ``[B]`` and re-spawn those envs."""
@@ -448,7 +451,7 @@ class Trainer:
                 if cfg.law_refresh and k > 0:
                     with torch.inference_mode():
                         executed = action + self.actor.law_on_observation(
-                            self._obs().self_obs) - law0
+                            self._self_obs()) - law0
                 self.out = self.step_fn(self.params, self.out.state, executed)
                 self._remember()
                 r = self.out.reward
