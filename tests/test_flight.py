@@ -507,6 +507,38 @@ def test_nominal_paper_flight_with_relay_reference(rig_factory) -> None:
     assert res.overruns <= 0.05 * res.ticks
 
 
+def test_nominal_paper_flight_with_gat_dr(rig_factory) -> None:
+    """The same flight with the shipped ``gat-dr`` (issue 14's general policy: the
+    velocity-reference law on the relayed memory plus a bounded learned correction, run
+    every tick).
+
+    Measured (2026-12-21, 4 flights): the linked f3-f5 mean 0.029-0.036 m, max 0.043-0.056
+    m after 2 s; the blind f2 (jammed 51-54 % of the mission) mean 0.040-0.049 m, max
+    0.154-0.155 m, where ``relay-reference`` drifted 0.25-1.29 m (above). Bounds, about
+    twice that for the linked followers and three times for f2: linked mean < 0.07 m and
+    < 0.10 m after 2 s; f2 mean < 0.15 m and max < 0.45 m.
+    """
+    from resform.learning.locate import shipped_policy_names
+
+    if "gat-dr" not in shipped_policy_names():
+        pytest.skip("the shipped policy gat-dr is not installed")
+    rig = rig_factory(natnet=True, mission={"duration": 9.0})
+    res = rig.runtime(OnnxPolicy(resolve_policy_onnx("gat-dr")), "gat-dr").run()
+    assert res.reason == "completed", res.events
+    log = read_flight_log(res.log_path)
+    m = log.phase_mask("mission")
+    err, mt, att = log.err[m], log.mt[m], log.attacked[m]
+    assert np.isfinite(err).all()
+    mean = err.mean(axis=0)
+    late = err[mt >= 2.0].max(axis=0)
+    print("gat-dr: formation error mean", mean.round(3), "max after 2 s", late.round(3),
+          "max", err.max(axis=0).round(3), "attacked fraction", att.mean(axis=0).round(2))
+    assert 0.1 < att[:, 0].mean() < 0.9 and not att[:, 1:].any()
+    assert (mean[1:] < 0.07).all() and (late[1:] < 0.10).all(), (mean, late)
+    assert mean[0] < 0.15 and err[:, 0].max() < 0.45, (mean, late)
+    assert res.overruns <= 0.05 * res.ticks
+
+
 # ------------------------------------------------------------------------------------------
 # faults
 # ------------------------------------------------------------------------------------------
