@@ -426,6 +426,24 @@ LINKED_MEAN, LINKED_MAX = 0.30, 0.45  # f3, f4, f5: never jammed
 JAMMED_MEAN, JAMMED_MAX = 0.80, 1.60  # f2: jammed for part of the mission
 
 
+def _nominal_flight(rig_factory, policy, name: str):  # noqa: ANN001, ANN202
+    """Fly the paper's nominal mission (one 9 s cycle, NatNet) with ``policy``; return the
+    result, the log, the mission mask, and per follower the formation error ``err`` [T, F],
+    mission time ``mt``, ``attacked`` [T, F], the mean and the max after 2 s of settling."""
+    rig = rig_factory(natnet=True, mission={"duration": 9.0})
+    res = rig.runtime(policy, name).run()
+    assert res.reason == "completed", res.events
+    log = read_flight_log(res.log_path)
+    m = log.phase_mask("mission")
+    err, mt, att = log.err[m], log.mt[m], log.attacked[m]
+    assert np.isfinite(err).all()
+    mean = err.mean(axis=0)
+    late = err[mt >= 2.0].max(axis=0)
+    print(f"{name}: formation error mean", mean.round(3), "max after 2 s", late.round(3),
+          "max", err.max(axis=0).round(3), "attacked fraction", att.mean(axis=0).round(2))
+    return rig, res, log, m, err, att, mean, late
+
+
 def test_nominal_paper_flight(rig_factory, gat_policy: OnnxPolicy, tmp_path: Path) -> None:
     """The paper's real flight (its formation, 2 m forward and back along y in 8 s, the
     jammer at [-0.738, 2.915, 0.102] with 3 m range on f2) with the shipped GAT policy,
@@ -450,17 +468,7 @@ def test_nominal_paper_flight(rig_factory, gat_policy: OnnxPolicy, tmp_path: Pat
       mean < 0.80 m and max < 1.60 m (two slot spacings: it stays with the formation and
       comes back when the link returns).
     """
-    rig = rig_factory(natnet=True, mission={"duration": 9.0})
-    res = rig.runtime(gat_policy, "nominal").run()
-    assert res.reason == "completed", res.events
-    log = read_flight_log(res.log_path)
-    m = log.phase_mask("mission")
-    err, mt, att = log.err[m], log.mt[m], log.attacked[m]
-    assert np.isfinite(err).all()
-    mean = err.mean(axis=0)
-    late = err[mt >= 2.0].max(axis=0)
-    print("formation error mean", mean.round(3), "max after 2 s", late.round(3),
-          "max", err.max(axis=0).round(3), "attacked fraction", att.mean(axis=0).round(2))
+    rig, res, log, m, err, att, mean, late = _nominal_flight(rig_factory, gat_policy, "nominal")
     assert 0.1 < att[:, 0].mean() < 0.9 and not att[:, 1:].any()
     assert (mean[1:] < LINKED_MEAN).all() and (late[1:] < LINKED_MAX).all(), (mean, late)
     assert mean[0] < JAMMED_MEAN and err[:, 0].max() < JAMMED_MAX, (mean, late)
@@ -488,20 +496,9 @@ def test_nominal_paper_flight_with_relay_reference(rig_factory) -> None:
     """
     from resform.deployment.policy import LawPolicy
 
-    rig = rig_factory(natnet=True, mission={"duration": 9.0})
-    law = LawPolicy("relay-reference", 0.1, 1.0 / rig.cfg.control.control_hz)
-    res = rig.runtime(law, "relay-reference").run()
-    assert res.reason == "completed", res.events
-    log = read_flight_log(res.log_path)
+    law = LawPolicy("relay-reference", 0.1, 1.0 / 30.0)  # paper_flight's 30 Hz
+    _, res, log, _, err, att, mean, late = _nominal_flight(rig_factory, law, "relay-reference")
     assert log.header["policy"]["metadata"]["law"] == "relay-reference"
-    m = log.phase_mask("mission")
-    err, mt, att = log.err[m], log.mt[m], log.attacked[m]
-    assert np.isfinite(err).all()
-    mean = err.mean(axis=0)
-    late = err[mt >= 2.0].max(axis=0)
-    print("relay-reference: formation error mean", mean.round(3), "max after 2 s",
-          late.round(3), "max", err.max(axis=0).round(3), "attacked fraction",
-          att.mean(axis=0).round(2))
     assert att[:, 0].mean() > 0.1 and not att[:, 1:].any()
     assert (mean[1:] < 0.06).all() and (late[1:] < 0.08).all(), (mean, late)
     assert res.overruns <= 0.05 * res.ticks
@@ -522,17 +519,8 @@ def test_nominal_paper_flight_with_gat_dr(rig_factory) -> None:
 
     if "gat-dr" not in shipped_policy_names():
         pytest.skip("the shipped policy gat-dr is not installed")
-    rig = rig_factory(natnet=True, mission={"duration": 9.0})
-    res = rig.runtime(OnnxPolicy(resolve_policy_onnx("gat-dr")), "gat-dr").run()
-    assert res.reason == "completed", res.events
-    log = read_flight_log(res.log_path)
-    m = log.phase_mask("mission")
-    err, mt, att = log.err[m], log.mt[m], log.attacked[m]
-    assert np.isfinite(err).all()
-    mean = err.mean(axis=0)
-    late = err[mt >= 2.0].max(axis=0)
-    print("gat-dr: formation error mean", mean.round(3), "max after 2 s", late.round(3),
-          "max", err.max(axis=0).round(3), "attacked fraction", att.mean(axis=0).round(2))
+    _, res, _, _, err, att, mean, late = _nominal_flight(
+        rig_factory, OnnxPolicy(resolve_policy_onnx("gat-dr")), "gat-dr")
     assert 0.1 < att[:, 0].mean() < 0.9 and not att[:, 1:].any()
     assert (mean[1:] < 0.07).all() and (late[1:] < 0.10).all(), (mean, late)
     assert mean[0] < 0.15 and err[:, 0].max() < 0.45, (mean, late)
