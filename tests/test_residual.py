@@ -201,7 +201,8 @@ def test_law_refresh_with_no_correction_is_the_classical_law_at_every_step():
 
 def test_law_on_observation_reads_the_link_then_the_memory():
     """The refreshed law's leader data: o1's link fields on a linked row, the memory's on
-    a jammed row with a sample, the blanked fields on a jammed row without one."""
+    a jammed row, with a sample or without one (then the memory columns are what the
+    memory source gives a follower with no sample: zeros, or -p*_1i with relay-law)."""
     from resform.learning.networks import reference_action
 
     scen = load_scenario("circle-no-attack")
@@ -212,7 +213,7 @@ def test_law_on_observation_reads_the_link_then_the_memory():
     x[:, 16] = torch.tensor([0.0, 0.3, 1.0])  # age feature: fresh, remembered, none
     with torch.no_grad():
         got = actor.law_on_observation(x)
-    fields = torch.stack([x[0, 3:9], x[1, 10:16], x[2, 3:9]])
+    fields = torch.stack([x[0, 3:9], x[1, 10:16], x[2, 10:16]])
     want = reference_action(x[:, 0:3], fields, actor.law, x[:, 17:20])
     torch.testing.assert_close(got, want)
     with pytest.raises(ValueError, match="residual"):
@@ -283,3 +284,65 @@ def test_residual_source_memory_puts_the_law_on_the_relayed_memory():
         Actor("gat", 3, 16, residual=0.1, residual_source="memory")
     with pytest.raises(ValidationError, match="residual_source"):
         PPOConfig(scenario="circle", residual=0.02, residual_source="memory")
+
+
+def _stepwise_gap(scen, ctl, ref, steps: int) -> float:  # noqa: ANN001
+    """Largest |action difference| between ``ctl`` and ``ref`` over ``steps`` steps of
+    ``scen`` (4 episodes, seed 500), the simulator driven by ``ref``'s actions."""
+    from resform.simulation.core import Simulator
+
+    sim = Simulator(scen, seed=500)
+    out = sim.reset(4)
+    gap = 0.0
+    for _ in range(steps):
+        a, b = ref(out.meas, out.obs), ctl(out.meas, out.obs)
+        gap = max(gap, float((a - b).abs().max()))
+        out = sim.step(out.state, a)
+    return gap
+
+
+@pytest.mark.parametrize("name", ["val-04", "val-07"])
+def test_relay_law_with_no_correction_is_relay_reference_at_every_step(name):
+    """Known answer (``memory_source = "relay-law"``): the correction zeroed, the residual
+    actor on the relayed memory with its law refreshed commands exactly what
+    ``relay-reference`` commands, step by step, on a square path under Bernoulli link loss
+    (val-04: the relayed acceleration's tangential part) and under a moving whole-swarm
+    jammer that catches followers before any sample (val-07: the blanked link's pull
+    towards the offset). With ``memory_source = "relay"`` it does not."""
+    from resform.control.classical import RelayReferenceController
+    from resform.learning.policies import PolicyController
+
+    scen = load_scenario(name)
+    gaps = {}
+    for source in ("relay-law", "relay"):
+        actor = _relay_reference_actor(scen, residual_source="memory")
+        ctl = PolicyController(actor, "law", decision_period=5, dt=scen.dt,
+                               memory_source=source, law_refresh=True)
+        gaps[source] = _stepwise_gap(scen, ctl, RelayReferenceController(scen), 150)
+    assert gaps["relay-law"] < 1e-5, gaps
+    assert gaps["relay"] > 1e-2, gaps
+
+
+def test_a_correction_gated_to_jammed_followers_leaves_linked_ones_the_law():
+    """``correction = "jammed"``: with a large learned correction, a linked row commands the
+    law alone and a jammed row the law plus the correction (by at most ``residual``); it
+    needs a residual."""
+    from pydantic import ValidationError
+
+    from resform.learning.config import PPOConfig
+
+    scen = load_scenario("circle-no-attack")
+    actor = _relay_reference_actor(scen, residual_source="memory", correction="jammed")
+    with torch.no_grad():
+        actor.net.trunk[-1].bias.fill_(3.0)
+    x = torch.randn(4, 20) * 0.1
+    x[:, 9] = torch.tensor([1.0, 1.0, 0.0, 0.0])
+    nbr, mask = torch.randn(4, scen.n_max, 6), torch.ones(4, scen.n_max, dtype=torch.bool)
+    with torch.no_grad():
+        diff = actor(x, nbr, mask) - actor.law_on_observation(x)
+    assert float(diff[:2].abs().max()) == 0.0
+    assert float(diff[2:, :3].abs().min()) > 0.019 and float(diff.abs().max()) <= 0.02 + 1e-6
+    with pytest.raises(ValueError, match="correction"):
+        Actor("flatten", 3, 16, residual=0.1, correction="bogus")
+    with pytest.raises(ValidationError, match="correction"):
+        PPOConfig(scenario="circle", correction="jammed")

@@ -72,6 +72,7 @@ def export_onnx(policy: str | Path, out: str | Path, opset: int = 18) -> Path:
             "memory_source": meta.get("memory_source", "own"),
             "leader_acc": meta.get("leader_acc", "0"),
             "law_refresh": meta.get("law_refresh", "0"),
+            "correction": meta.get("correction", "always"),
             "v_max": meta.get("v_max", str(dyn.v_max)),
             "yaw_rate_max": meta.get("yaw_rate_max", str(dyn.yaw_rate_max)),
             "layout": LAYOUT_VERSION, "source": str(policy),

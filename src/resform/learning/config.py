@@ -129,11 +129,14 @@ class PPOConfig(_Config):
                       "dead-reckoning of the last leader-link sample and its age (7 columns, "
                       "resform.simulation.memory), so a follower jammed with no neighbour "
                       "still has an estimate of the leader")
-    memory_source: Literal["own", "relay"] = _f(
+    memory_source: Literal["own", "relay", "relay-law"] = _f(
         "own", "what the leader memory holds (with memory = true): own (the follower's last "
         "link sample, dead-reckoned) | relay (ours, issue 14's multi-hop): the freshest of "
         "that and the estimates its sensed neighbours send over the inter-follower messages, "
-        "3 hops per step (resform.simulation.memory.relay, as relay-displacement)")
+        "3 hops per step (resform.simulation.memory.relay, as relay-displacement) | "
+        "relay-law: relay, with the columns exactly what relay-reference's law flies on "
+        "(the relayed leader acceleration with its tangential part; a follower with no "
+        "sample yet, the blanked link's slot error -p*_1i)")
     memory_fuse: Literal["trunk", "gate"] = _f(
         "trunk", "how the leader memory enters the actor (with memory = true): trunk (the "
         "trunk and the link readout both see its 7 columns) | gate (needs fuse = estimate; "
@@ -163,6 +166,10 @@ class PPOConfig(_Config):
         "(with residual > 0): estimate (the link fields the trunk acts on: with fuse = "
         "estimate, the link readout's) | memory (ours, issue 14; needs memory = true: the "
         "remembered or relayed fields, relay-reference's; the network then only corrects)")
+    correction: Literal["always", "jammed"] = _f(
+        "always", "which followers the residual actor's learned correction acts on (with "
+        "residual > 0): always | jammed (ours, issue 14): only a follower whose link flag "
+        "is down; a linked one flies the law alone, exactly as precise as it")
     law_refresh: bool = _f(False, "residual actors (ours, issue 14): between two decisions "
                            "the law part of the held action follows the measurements at "
                            "every simulator step; the executed action is the held one plus "
@@ -184,15 +191,18 @@ class PPOConfig(_Config):
         if self.aux_coef > 0 and self.fuse != "estimate":
             raise ValueError("config field 'aux_coef': > 0 trains the link readout, which "
                              f"needs fuse = 'estimate' (fuse is {self.fuse!r})")
-        if self.memory_source == "relay" and not self.memory:
-            raise ValueError("config field 'memory_source': 'relay' fills the leader memory, "
-                             "so it needs memory = true")
+        if self.memory_source != "own" and not self.memory:
+            raise ValueError(f"config field 'memory_source': {self.memory_source!r} fills the "
+                             "leader memory, so it needs memory = true")
         if self.leader_acc and not self.memory:
             raise ValueError("config field 'leader_acc': its columns come after the leader "
                              "memory's, so it needs memory = true")
         if self.residual_source == "memory" and not (self.memory and self.residual > 0):
             raise ValueError("config field 'residual_source': 'memory' puts the residual law on "
                              "the leader memory, so it needs memory = true and residual > 0")
+        if self.correction == "jammed" and not self.residual > 0:
+            raise ValueError("config field 'correction': 'jammed' gates the residual actor's "
+                             f"correction, so it needs residual > 0 (residual is {self.residual})")
         if self.law_refresh and not self.residual > 0:
             raise ValueError("config field 'law_refresh': refreshes the residual actor's law, "
                              f"so it needs residual > 0 (residual is {self.residual})")

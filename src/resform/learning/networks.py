@@ -387,6 +387,8 @@ RESIDUAL_LAWS = {"displacement": displacement_action, "reference": reference_act
 #: Where a residual actor's law reads a jammed follower's leader data
 #: (``PPOConfig.residual_source``).
 RESIDUAL_SOURCES = ("estimate", "memory")
+#: Which followers a residual actor's learned correction acts on (``PPOConfig.correction``).
+CORRECTIONS = ("always", "jammed")
 
 
 class Actor(nn.Module):
@@ -408,12 +410,14 @@ class Actor(nn.Module):
                  init_log_std: float = math.log(1.0 / 3.0), normalize: bool = False,
                  residual: float = 0.0, tau: float = 0.1, v_max: float = 3.0,
                  residual_law: str = "displacement", residual_source: str = "estimate",
-                 **net_options: Any) -> None:
+                 correction: str = "always", **net_options: Any) -> None:
         """``net_options``: the :class:`EncodedMLP` options (``fuse``, ``memory``,
         ``memory_fuse``, ``leader_acc``). ``residual_source`` (``PPOConfig``): where the
         law reads a jammed follower's leader data, ``"estimate"`` (the link fields the
         trunk acts on) or ``"memory"`` (:meth:`law_on_observation`, the remembered or
-        relayed fields, as ``relay-reference``)."""
+        relayed fields, as ``relay-reference``). ``correction = "jammed"`` (``PPOConfig``):
+        the learned correction acts on jammed followers only (link flag down); a linked one
+        flies the law alone."""
         super().__init__()
         self.net = EncodedMLP(encoder, n_max, ACTION_DIM, hidden, normalize, **net_options)
         self.log_std = nn.Parameter(torch.full((ACTION_DIM,), float(init_log_std)))
@@ -428,6 +432,9 @@ class Actor(nn.Module):
         if residual_source == "memory" and not self.net.memory:
             raise ValueError("residual_source 'memory' needs the leader memory (memory = true)")
         self.residual_source = residual_source
+        if correction not in CORRECTIONS:
+            raise ValueError(f"correction must be one of {CORRECTIONS}, not {correction!r}")
+        self.correction = correction
         if self.residual > 0:
             self.register_buffer("law", torch.tensor([tau, v_max, KP, KV]))
 
@@ -443,12 +450,16 @@ class Actor(nn.Module):
             out, link = self.net(self_obs, nbr, mask, with_link=True)
             acc = self_obs[..., ACC_COLUMNS] if self.net.leader_acc else None
             base = RESIDUAL_LAWS[self.residual_law](self_obs[..., 0:3], link, self.law, acc)
-        return (base + self.residual * torch.tanh(out)).clamp(-1.0, 1.0)
+        corr = torch.tanh(out)
+        if self.correction == "jammed":  # linked: the law alone, as precise as it is
+            corr = corr * (self_obs[..., LINK_FLAG:LINK_FLAG + 1] < 0.5).to(corr.dtype)
+        return (base + self.residual * corr).clamp(-1.0, 1.0)
 
     def law_on_observation(self, self_obs: torch.Tensor) -> torch.Tensor:
         """The residual's law on o1's own leader data, without the network
         (``PPOConfig.law_refresh``): the link fields where linked; with ``memory``, the
-        remembered (or relayed) fields where jammed after a sample; else the blanked fields.
+        remembered (or relayed) fields where jammed (before any sample they are the blanked
+        link fields, zeros; with ``memory_source = "relay-law"`` the blanked link's -p*_1i).
 
         Shapes: self_obs ``[..., D]`` (raw, as fed to :meth:`forward`) -> ``[..., 4]``."""
         if self.residual <= 0:
@@ -457,8 +468,7 @@ class Actor(nn.Module):
         if self.net.memory:
             remembered = self_obs[..., MEMORY_COLUMNS.start:MEMORY_AGE]
             jammed = self_obs[..., LINK_FLAG:LINK_FLAG + 1] < 0.5
-            known = self_obs[..., MEMORY_AGE:MEMORY_AGE + 1] < 1.0
-            link = torch.where(jammed & known, remembered, link)
+            link = torch.where(jammed, remembered, link)
         acc = self_obs[..., ACC_COLUMNS] if self.net.leader_acc else None
         return RESIDUAL_LAWS[self.residual_law](self_obs[..., 0:3], link, self.law, acc)
 

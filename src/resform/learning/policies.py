@@ -42,7 +42,8 @@ def load_actor(name_or_dir: str | Path) -> tuple[Actor, dict[str, str]]:
                       leader_acc=meta.get("leader_acc", "0") == "1",
                       residual=float(meta.get("residual", "0")),
                       residual_law=meta.get("residual_law", "displacement"),
-                      residual_source=meta.get("residual_source", "estimate"))
+                      residual_source=meta.get("residual_source", "estimate"),
+                      correction=meta.get("correction", "always"))
         actor.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("actor.")})
     except (KeyError, RuntimeError, ValueError) as exc:
         raise CheckpointError(f"{path}: weights do not match a resform actor: {exc}") from exc
@@ -140,9 +141,10 @@ class PolicyController:
         if self.uses_memory:
             self.memory = leader_memory.remember(self.memory, meas, self.dt,
                                                  self.memory_source)
-            acc = (leader_memory.acceleration(self.memory, meas)
+            acc = (leader_memory.acceleration(self.memory, meas, self.memory_source)
                    if getattr(self.actor.net, "leader_acc", False) else None)
-            self_obs = leader_memory.with_memory(self_obs, self.memory, meas.offsets, acc)
+            self_obs = leader_memory.with_memory(self_obs, self.memory, meas.offsets, acc,
+                                                 self.memory_source)
         if self._held is None or self._calls % self.decision_period == 0:
             nbr, mask = obs.nbr_obs, obs.nbr_mask
             if self.n_max is not None:

@@ -345,7 +345,7 @@ class Trainer:
             new = leader_memory.remember(None, self.out.meas, dt, src)
             self.memory = leader_memory.select_rows(fresh, new, self.memory)
         if self.cfg.leader_acc:
-            self.memory_acc = leader_memory.acceleration(self.memory, self.out.meas)
+            self.memory_acc = leader_memory.acceleration(self.memory, self.out.meas, src)
 
     def _obs(self) -> PolicyObservation:
         """The policy's observation now: the simulator's, with the leader memory's columns
@@ -361,7 +361,7 @@ class Trainer:
         if not self.cfg.memory:
             return self_obs
         return leader_memory.with_memory(self_obs, self.memory, self.params.offsets_all[1:],
-                                         self.memory_acc)
+                                         self.memory_acc, self.cfg.memory_source)
 
     def _end_episodes(self, done: torch.Tensor) -> None:
         """Log the finished episodes of the envs ``done`` ``[B]`` and re-spawn those envs."""
@@ -555,6 +555,7 @@ class Trainer:
                 "leader_acc": str(int(self.cfg.leader_acc)),
                 "residual": str(self.cfg.residual), "residual_law": self.cfg.residual_law,
                 "residual_source": self.cfg.residual_source,
+                "correction": self.cfg.correction,
                 "law_refresh": str(int(self.cfg.law_refresh)),
                 "decision_period": str(self.cfg.decision_period),
                 "normalize": str(int(self.cfg.normalize)),
@@ -630,6 +631,10 @@ class Trainer:
         self.ep_limit = (resume["ep.limit"].clone() if "ep.limit" in resume else
                          torch.full((B,), T, dtype=torch.long))
         if self.cfg.memory:
+            if "memory.acc" not in resume and "memory.rel" in resume:
+                # saved before the field existed; it is rewritten before it is read (at
+                # the next step's memory update)
+                resume = {**resume, "memory.acc": torch.zeros_like(resume["memory.rel"])}
             missing = [k for k in leader_memory.LeaderMemory._fields if f"memory.{k}" not in resume]
             if missing:
                 raise ValueError(f"resume file: missing leader-memory fields {missing} "
@@ -662,7 +667,7 @@ def build_trainer(cfg: PPOConfig) -> Trainer:
     # the residual law's constants are the first member's (a pool's drone models may differ)
     actor = Actor(cfg.encoder, n_max, cfg.hidden, cfg.init_log_std, cfg.normalize,
                   residual=cfg.residual, residual_law=cfg.residual_law,
-                  residual_source=cfg.residual_source,
+                  residual_source=cfg.residual_source, correction=cfg.correction,
                   tau=velocity_time_constant(scen),
                   v_max=scen.dynamics.v_max, fuse=cfg.fuse, memory=cfg.memory,
                   memory_fuse=cfg.memory_fuse, leader_acc=cfg.leader_acc)

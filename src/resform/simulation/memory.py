@@ -19,7 +19,7 @@ The follower's own velocity ``v_i`` is its own sensing, which the jammer does no
 With the link up, the memory is the sample itself (age 0). A follower that has had no
 sample yet knows nothing (``known`` False).
 
-Shapes (B environments, F followers): ``rel``, ``vel``, ``omega``, ``ego_vel``
+Shapes (B environments, F followers): ``rel``, ``vel``, ``omega``, ``ego_vel``, ``acc``
 ``[B, F, 3]``; ``age`` ``[B, F]`` (s since the last sample); ``known`` ``[B, F]`` bool.
 """
 
@@ -45,6 +45,11 @@ ACC_DIM = 3
 AGE_SCALE = 5.0
 #: Below this leader speed (m/s) the turn rate is taken as zero.
 MIN_TURN_SPEED = 0.1
+#: Where a learned policy's memory columns come from (``PPOConfig.memory_source``):
+#: ``own`` (:func:`update`), ``relay`` (then :func:`relay`), and ``relay-law``: the relay,
+#: with the columns exactly what ``relay-reference``'s law flies on (:func:`columns`,
+#: :func:`acceleration`).
+MEMORY_SOURCES = ("own", "relay", "relay-law")
 
 
 class LeaderMemory(NamedTuple):
@@ -56,6 +61,10 @@ class LeaderMemory(NamedTuple):
     ego_vel: Array
     age: Array
     known: Array
+    #: The leader acceleration the follower flies on: the link sample's where linked, the
+    #: one :func:`relay` handed over where it took a neighbour's estimate, else the
+    #: remembered turn's centripetal one (:func:`centripetal`).
+    acc: Array
 
 
 def _cross(a: Array, b: Array) -> Array:
@@ -84,7 +93,7 @@ def empty(meas: Measurements) -> LeaderMemory:
     z = xp.zeros_like(meas.ego_vel)
     return LeaderMemory(z, z, z, z, xp.zeros(meas.link_up.shape, dtype=meas.ego_vel.dtype,
                                              device=device(meas.ego_vel)),
-                        xp.zeros_like(meas.link_up))
+                        xp.zeros_like(meas.link_up), z)
 
 
 def _propagate(mem: LeaderMemory, ego_vel: Array, dt: float) -> tuple[Array, Array]:
@@ -108,14 +117,16 @@ def update(mem: LeaderMemory | None, meas: Measurements, dt: float) -> LeaderMem
     link = meas.link_up[..., None]
     rel, vel = _propagate(mem, meas.ego_vel, dt)
     omega = turn_rate(meas.leader_vel, meas.leader_acc)
-    return LeaderMemory(
+    new = LeaderMemory(
         rel=xp.where(link, meas.leader_rel, rel),
         vel=xp.where(link, meas.leader_vel, vel),
         omega=xp.where(link, omega, mem.omega),
         ego_vel=meas.ego_vel,
         age=xp.where(meas.link_up, xp.zeros_like(mem.age), mem.age + dt),
         known=mem.known | meas.link_up,
+        acc=mem.acc,
     )
+    return new._replace(acc=xp.where(link, meas.leader_acc, centripetal(new)))
 
 
 def select_rows(where: Array, a: LeaderMemory, b: LeaderMemory) -> LeaderMemory:
@@ -126,32 +137,46 @@ def select_rows(where: Array, a: LeaderMemory, b: LeaderMemory) -> LeaderMemory:
                           for x, y in zip(a, b, strict=True)))
 
 
-def columns(mem: LeaderMemory, offsets: Array) -> Array:
+def _check_source(source: str) -> None:
+    if source not in MEMORY_SOURCES:
+        raise ValueError(f"memory source must be one of {MEMORY_SOURCES}, not {source!r}")
+
+
+def columns(mem: LeaderMemory, offsets: Array, source: str = "own") -> Array:
     """The memory columns of o1 ``[B, F, 7]``: remembered slot error ``r - p*_1i``,
     remembered leader velocity, and the age feature ``age / (age + 5 s)``; zeros and age
     feature 1 for a follower with no sample yet. With the link up they equal the link
-    fields (o1[3:9]) and age 0."""
+    fields (o1[3:9]) and age 0. ``source = "relay-law"``: a follower with no sample yet
+    has the slot error of the blanked link, ``-p*_1i`` (its law's pull towards the
+    offset, which flies it out of a jammer's range, as the classical laws do)."""
+    _check_source(source)
     xp = array_namespace(mem.rel)
     k3 = xp.astype(mem.known[..., None], mem.rel.dtype)
     age = xp.where(mem.known, mem.age / (mem.age + AGE_SCALE), xp.ones_like(mem.age))
-    return xp.concat([(mem.rel - offsets) * k3, mem.vel * k3, age[..., None]], axis=-1)
+    err = mem.rel * k3 - offsets if source == "relay-law" else (mem.rel - offsets) * k3
+    return xp.concat([err, mem.vel * k3, age[..., None]], axis=-1)
 
 
-def acceleration(mem: LeaderMemory, meas: Measurements) -> Array:
+def acceleration(mem: LeaderMemory, meas: Measurements, source: str = "own") -> Array:
     """The leader acceleration a follower knows ``[B, F, 3]``: the link sample's where the
     link is up, else the remembered turn's centripetal one (:func:`centripetal`; after
-    :func:`relay`, the turn of the estimate relayed to it). It is the displacement law's
+    :func:`relay`, the turn of the estimate relayed to it). ``source = "relay-law"``: the
+    one :func:`relay` hands over (``mem.acc``: a linked neighbour's link sample, with its
+    tangential part), as ``relay-reference`` flies on. It is the displacement law's
     feed-forward term, which o1 does not carry."""
+    _check_source(source)
+    if source == "relay-law":
+        return mem.acc
     xp = array_namespace(mem.rel)
     return xp.where(meas.link_up[..., None], meas.leader_acc, centripetal(mem))
 
 
 def with_memory(self_obs: Array, mem: LeaderMemory, offsets: Array,
-                leader_acc: Array | None = None) -> Array:
+                leader_acc: Array | None = None, source: str = "own") -> Array:
     """o1 ``[B, F, 10]`` with the memory columns appended: ``[B, F, 17]``, and after them
     ``leader_acc`` ``[B, F, 3]`` when given (:func:`acceleration`): ``[B, F, 20]``."""
     xp = array_namespace(self_obs)
-    parts = [self_obs, columns(mem, offsets)]
+    parts = [self_obs, columns(mem, offsets, source)]
     if leader_acc is not None:
         parts.append(xp.astype(leader_acc, self_obs.dtype))
     return xp.concat(parts, axis=-1)
@@ -231,18 +256,13 @@ def relay(mem: LeaderMemory, meas: Measurements,
             vel=xp.where(t3, _at_followers(mem.vel, src), mem.vel),
             omega=xp.where(t3, _at_followers(mem.omega, src), mem.omega),
             age=xp.where(take, best_age, mem.age), known=mem.known | take)
-    return mem, acc
-
-
-#: Where a learned policy's memory columns come from (``PPOConfig.memory_source``).
-MEMORY_SOURCES = ("own", "relay")
+    return mem._replace(acc=acc), acc
 
 
 def remember(mem: LeaderMemory | None, meas: Measurements, dt: float,
              source: str = "own") -> LeaderMemory:
     """One step of a learned policy's memory: :func:`update`, then with ``source =
-    "relay"`` the neighbours' relayed estimates (:func:`relay`)."""
-    if source not in MEMORY_SOURCES:
-        raise ValueError(f"memory source must be one of {MEMORY_SOURCES}, not {source!r}")
+    "relay"`` or ``"relay-law"`` the neighbours' relayed estimates (:func:`relay`)."""
+    _check_source(source)
     mem = update(mem, meas, dt)
-    return relay(mem, meas)[0] if source == "relay" else mem
+    return mem if source == "own" else relay(mem, meas)[0]
