@@ -234,7 +234,12 @@ def _cfg(scenario: str, steps: int, **extra):
                                     "memory_source": "relay"},
                                    {"fuse": "estimate", "aux_coef": 1.0, "memory_fuse": "gate",
                                     "memory_source": "relay", "leader_acc": True,
-                                    "residual": 0.1}])
+                                    "residual": 0.1},
+                                   {"fuse": "estimate", "aux_coef": 1.0, "memory_fuse": "gate",
+                                    "memory_source": "relay-law", "leader_acc": True,
+                                    "residual": 0.02, "residual_law": "reference",
+                                    "residual_source": "memory", "law_refresh": True,
+                                    "correction": "jammed"}])
 def test_exact_resume_with_memory(tiny, tmp_path, extra):
     """The memory is part of the rollout state: a run stopped and resumed equals the
     uninterrupted one to the bit (episodes end inside the run: 20 steps, staggered)."""
@@ -296,14 +301,16 @@ def test_trainer_memory_matches_a_fresh_replay_of_its_measurements(tiny):
 @pytest.mark.parametrize("memory_fuse,source,acc", [("trunk", "own", False),
                                                    ("gate", "own", False),
                                                    ("gate", "relay", False),
-                                                   ("gate", "relay", True)])
+                                                   ("gate", "relay", True),
+                                                   ("gate", "relay-law", True)])
 def test_memory_policy_exports_and_the_flight_runtime_carries_its_memory(tiny, tmp_path,
                                                                            memory_fuse, source,
                                                                            acc):
     """A memory policy exports with a 17-column o1 (20 with ``leader_acc``); onnxruntime
     matches torch on it; the flight runtime appends the memory columns it carries tick to
     tick, which grow in age while a follower is jammed and equal the link fields while it
-    is linked, and the leader acceleration after them."""
+    is linked, and the leader acceleration after them (with ``relay-law``, the relayed
+    one's tangential part too)."""
     pytest.importorskip("onnxruntime")
     from resform.deployment.export import export_onnx, onnx_metadata
     from resform.deployment.flight_config import load_flight_config
@@ -352,12 +359,12 @@ def test_memory_policy_exports_and_the_flight_runtime_carries_its_memory(tiny, t
     assert (out.self_obs[:, 16] == 0).all()
     ctl.att_targets[:] = True  # now every follower is jammed, wherever the jammer is
     ctl.att_range[:] = 1e3
-    if source == "relay":
+    if source != "own":
         ctl.att_targets[:, 0] = False  # ... but F1, whose fresh sample the others relay
     for _ in range(3):
         pos = pos + vel * ctl.dt
-        out = ctl.step(pos, vel, np.ones(n, bool), pos[0], vel[0], z)
-    if source == "relay":
+        out = ctl.step(pos, vel, np.ones(n, bool), pos[0], vel[0], a1)
+    if source != "own":
         assert out.attacked[1:].all() and not out.attacked[0]
         assert (out.self_obs[1:, 3:10] == 0).all()
         # hops of 1 ms (0 for F2, which senses the leader 0.8 m away), not the 60 ms since
@@ -370,3 +377,11 @@ def test_memory_policy_exports_and_the_flight_runtime_carries_its_memory(tiny, t
                                    3 * ctl.dt / (3 * ctl.dt + memory.AGE_SCALE), rtol=1e-5)
     np.testing.assert_allclose(out.self_obs[:, 13:16], np.tile([0.5, 0.0, 0.0], (n - 1, 1)),
                                atol=1e-6)
+    if acc and source != "own":  # F2 linked too: F3 and F4 relay a linked sample (with its
+        ctl.att_targets[:, 1] = False  # tangential a1), and none of them senses the leader
+        out = ctl.step(pos + vel * ctl.dt, vel, np.ones(n, bool), pos[0] + vel[0] * ctl.dt,
+                       vel[0], a1)
+        assert out.attacked[2:].all() and not out.attacked[:2].any()
+        want = a1 if source == "relay-law" else z  # "relay": the straight turn's centripetal
+        np.testing.assert_allclose(out.self_obs[2:, 17:20], np.tile(want, (n - 3, 1)),
+                                   atol=1e-6)

@@ -591,7 +591,7 @@ class Trainer:
         if self.memory is not None:
             t.update({f"memory.{k}": v for k, v in self.memory._asdict().items()})
         if self.memory_acc is not None:
-            t["memory_acc"] = self.memory_acc
+            t["memory_acc"] = self.memory_acc.clone()  # relay-law: it is memory.acc itself
         return t
 
     def load_state(self, policy: dict[str, torch.Tensor], resume: dict[str, torch.Tensor],
