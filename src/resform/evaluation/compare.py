@@ -207,26 +207,18 @@ VARIANTS: dict[str, dict[str, Any]] = {
                                    "residual": 0.02, "residual_law": "reference",
                                    "residual_source": "memory", "law_refresh": True,
                                    "scenario": "train-dr", "sim": "eager"},
-    # after the shipped gat-dr (gat-relay-ref-mem-fresh-dr), its correction zeroed, still
-    # trailed relay-reference on validation (0.136 against 0.129; val-04, val-07, val-09):
-    # its o1 lacked the relayed acceleration's tangential part and the blanked link's pull
-    # towards the offset before any sample. memory_source = "relay-law" feeds the law
-    # exactly relay-reference's inputs (zeroed, the two command the same to 1e-5); it
-    # differs from gat-relay-ref-mem-fresh-dr in that only. Its partner also gates the
-    # learned correction to jammed followers (PPOConfig.correction), so that a linked one
-    # flies the law alone; it differs from gat-relay-law-dr in that only.
-    "gat-relay-law-dr": {"algo": "ppo", "encoder": "gat", "fuse": "estimate", "aux_coef": 1.0,
-                         "memory": True, "memory_fuse": "gate", "memory_source": "relay-law",
-                         "leader_acc": True, "residual": 0.02, "residual_law": "reference",
-                         "residual_source": "memory", "law_refresh": True,
-                         "scenario": "train-dr", "sim": "eager"},
-    "gat-relay-law-jam-dr": {"algo": "ppo", "encoder": "gat", "fuse": "estimate",
-                             "aux_coef": 1.0, "memory": True, "memory_fuse": "gate",
-                             "memory_source": "relay-law", "leader_acc": True,
-                             "residual": 0.02, "residual_law": "reference",
-                             "residual_source": "memory", "law_refresh": True,
-                             "correction": "jammed", "scenario": "train-dr", "sim": "eager"},
 }
+# after the shipped gat-dr (gat-relay-ref-mem-fresh-dr), its correction zeroed, still
+# trailed relay-reference on validation (0.136 against 0.129; val-04, val-07, val-09):
+# its o1 lacked the relayed acceleration's tangential part and the blanked link's pull
+# towards the offset before any sample. memory_source = "relay-law" feeds the law
+# exactly relay-reference's inputs (zeroed, the two command the same to 1e-5); it
+# differs from gat-relay-ref-mem-fresh-dr in that only. Its partner also gates the
+# learned correction to jammed followers (PPOConfig.correction), so that a linked one
+# flies the law alone; it differs from gat-relay-law-dr in that only.
+VARIANTS["gat-relay-law-dr"] = {**VARIANTS["gat-relay-ref-mem-fresh-dr"],
+                                "memory_source": "relay-law"}
+VARIANTS["gat-relay-law-jam-dr"] = {**VARIANTS["gat-relay-law-dr"], "correction": "jammed"}
 #: The displacement law on a link estimator fitted by regression, one per encoder.
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",
                                       "est-flatten": "flatten"}
