@@ -200,10 +200,11 @@ def test_relay_carries_the_leader_estimate_hop_by_hop():
     meas, truth = _chain([True, False, False])
     mem0 = memory.update(None, meas, 0.02)
     assert mem0.known.tolist() == [[True, False, False]]
-    one, _ = relay(mem0, meas, hops=1)
+    one = relay(mem0, meas, hops=1)
     assert one.known.tolist() == [[True, True, False]]
     torch.testing.assert_close(one.rel[0, :2], truth[0, :2])
-    two, acc = relay(mem0, meas, hops=2)
+    two = relay(mem0, meas, hops=2)
+    acc = two.acc
     assert two.known.all()
     torch.testing.assert_close(two.rel, truth)
     torch.testing.assert_close(two.vel, torch.tensor([[0.5, 0.0, 0.0]]).expand(1, 3, 3))
@@ -216,7 +217,7 @@ def test_relay_needs_messages_and_prefers_the_freshest_estimate():
     from resform.simulation.memory import relay
 
     meas, truth = _chain([True, False, False], messages_ok=[True, False, True])
-    mem, _ = relay(memory.update(None, meas, 0.02), meas)
+    mem = relay(memory.update(None, meas, 0.02), meas)
     assert mem.known.tolist() == [[True, False, False]]  # F2 cut: nothing reaches F2 or F3
     # F3 holds an old estimate (2 s); F2, freshly relayed, replaces it with the exact one
     meas, truth = _chain([True, False, False])
@@ -225,19 +226,19 @@ def test_relay_needs_messages_and_prefers_the_freshest_estimate():
     stale[:, 1:] += 1.0
     old = old._replace(rel=stale, age=torch.tensor([[0.0, 5.0, 2.0]]),
                        known=torch.ones_like(old.known))
-    mem, _ = relay(old, meas)
+    mem = relay(old, meas)
     torch.testing.assert_close(mem.rel, truth)
     # all jammed and the leader out of sight: F3's 0.5 s estimate is the freshest, so F3
     # keeps its own and F2 takes F3's, moved by the sensed p_3 - p_2
     lone = meas._replace(link_up=torch.tensor([[False, False, False]]))
     blind = lone._replace(nbr_mask=lone.nbr_mask & (lone.nbr_index != 0))
     own = old._replace(age=torch.tensor([[3.0, 3.0, 0.5]]))
-    mem, _ = relay(own, blind)
+    mem = relay(own, blind)
     torch.testing.assert_close(mem.rel[0, 2], own.rel[0, 2])
     torch.testing.assert_close(mem.rel[0, 1], own.rel[0, 2] - (truth[0, 2] - truth[0, 1]))
     torch.testing.assert_close(mem.age[0], torch.tensor([0.502, 0.501, 0.5]))
     # F1 jammed but sensing the leader: exact by sensing, and F2, F3 take it from there
-    mem, _ = relay(own, lone)
+    mem = relay(own, lone)
     torch.testing.assert_close(mem.rel, truth)
 
 
@@ -271,8 +272,9 @@ def test_relay_gives_the_same_values_on_numpy():
     mem = mem._replace(age=torch.tensor([[0.0, 0.7, 0.2]]), known=torch.ones_like(mem.known))
     as_np = lambda t: t._replace(**{k: v.numpy() for k, v in t._asdict().items()  # noqa: E731
                                     if isinstance(v, torch.Tensor)})
-    got_t, acc_t = memory.relay(mem, meas)
-    got_n, acc_n = memory.relay(as_np(mem), as_np(meas))
+    got_t = memory.relay(mem, meas)
+    got_n = memory.relay(as_np(mem), as_np(meas))
+    acc_t, acc_n = got_t.acc, got_n.acc
     for a, b in zip(got_t, got_n, strict=True):
         assert isinstance(b, np.ndarray)
         np.testing.assert_allclose(b, a.numpy(), atol=1e-6)

@@ -115,7 +115,8 @@ class MemoryLaw:
         mem = memory.update(self.memory, meas, self.dt)
         acc = None
         if self.spec.memory == "relay":
-            mem, acc = memory.relay(mem, meas)
+            mem = memory.relay(mem, meas)
+            acc = mem.acc
         self.memory = mem
         return acceleration_on_memory(meas, mem, self.kp, self.kv, acc)
 

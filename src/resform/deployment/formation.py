@@ -296,12 +296,10 @@ class FormationController:
             return self._law_step(pos, ref_p, ref_v, meas, obs, attacked_t[0], link_up[0])
         self_obs = obs.self_obs
         if getattr(self.policy, "memory", False):
-            source = getattr(self.policy, "memory_source", "own")
-            self.memory = leader_memory.remember(self.memory, meas, self.dt, source)
-            acc = (leader_memory.acceleration(self.memory, meas, source)
-                   if getattr(self.policy, "leader_acc", False) else None)
-            self_obs = leader_memory.with_memory(self_obs, self.memory, meas.offsets, acc,
-                                                 source)
+            self.memory, self_obs = leader_memory.observe(
+                self.memory, meas, self_obs, self.dt,
+                getattr(self.policy, "memory_source", "own"),
+                getattr(self.policy, "leader_acc", False))
         self_obs = self_obs[0]
         self._nbr[:, :self.n_meas] = obs.nbr_obs[0]
         self._mask[:, :self.n_meas] = obs.nbr_mask[0]

@@ -139,12 +139,9 @@ class PolicyController:
         (any M) -> action ``[B, F, 4]``."""
         self_obs = obs.self_obs
         if self.uses_memory:
-            self.memory = leader_memory.remember(self.memory, meas, self.dt,
-                                                 self.memory_source)
-            acc = (leader_memory.acceleration(self.memory, meas, self.memory_source)
-                   if getattr(self.actor.net, "leader_acc", False) else None)
-            self_obs = leader_memory.with_memory(self_obs, self.memory, meas.offsets, acc,
-                                                 self.memory_source)
+            self.memory, self_obs = leader_memory.observe(
+                self.memory, meas, self_obs, self.dt, self.memory_source,
+                getattr(self.actor.net, "leader_acc", False))
         if self._held is None or self._calls % self.decision_period == 0:
             nbr, mask = obs.nbr_obs, obs.nbr_mask
             if self.n_max is not None:

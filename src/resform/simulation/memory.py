@@ -171,6 +171,17 @@ def acceleration(mem: LeaderMemory, meas: Measurements, source: str = "own") -> 
     return xp.where(meas.link_up[..., None], meas.leader_acc, centripetal(mem))
 
 
+def observe(mem: LeaderMemory | None, meas: Measurements, self_obs: Array, dt: float,
+            source: str = "own", leader_acc: bool = False) -> tuple[LeaderMemory, Array]:
+    """One step of a learned policy's memory and its o1: :func:`remember`, then o1 with the
+    memory columns (and with ``leader_acc`` the acceleration's, :func:`acceleration`), as
+    the evaluation controller and the flight runtime feed a memory policy. Returns the new
+    memory and o1 ``[B, F, 17]`` (``[B, F, 20]``)."""
+    mem = remember(mem, meas, dt, source)
+    acc = acceleration(mem, meas, source) if leader_acc else None
+    return mem, with_memory(self_obs, mem, meas.offsets, acc, source)
+
+
 def with_memory(self_obs: Array, mem: LeaderMemory, offsets: Array,
                 leader_acc: Array | None = None, source: str = "own") -> Array:
     """o1 ``[B, F, 10]`` with the memory columns appended: ``[B, F, 17]``, and after them
@@ -202,8 +213,7 @@ def _at_followers(x: Array, idx: Array) -> Array:
     return xp.reshape(got, (*idx.shape, *x.shape[2:]))
 
 
-def relay(mem: LeaderMemory, meas: Measurements,
-          hops: int = RELAY_HOPS) -> tuple[LeaderMemory, Array]:
+def relay(mem: LeaderMemory, meas: Measurements, hops: int = RELAY_HOPS) -> LeaderMemory:
     """Leader estimates passed between followers over their messages (multi-hop).
 
     Every follower j sends what it knows of the leader (``r_j = p_j - p_1``, ``v_1``, its
@@ -218,13 +228,13 @@ def relay(mem: LeaderMemory, meas: Measurements,
     else the remembered turn's centripetal one (:func:`centripetal`). Array API: the
     simulator's controllers and trainer run it on torch, the flight runtime on NumPy.
 
-    Shapes: ``mem`` fields ``[B, F, 3]`` / ``[B, F]``; returns the relayed memory and the
-    leader acceleration to fly on ``[B, F, 3]``.
+    Shapes: ``mem`` fields ``[B, F, 3]`` / ``[B, F]``; returns the relayed memory, its
+    ``acc`` the leader acceleration to fly on ``[B, F, 3]``.
     """
     xp = array_namespace(mem.rel)
     B, F, M = meas.nbr_mask.shape
     if not bool(xp.any(~meas.link_up)):  # everyone linked: nothing to relay (flight's fast path)
-        return mem, meas.leader_acc
+        return mem
     ok = meas.messages_ok if meas.messages_ok is not None else xp.ones_like(meas.link_up)
     lead = meas.nbr_mask & (meas.nbr_index == 0)  # [B, F, M]
     l3 = xp.astype(lead[..., None], mem.rel.dtype)
@@ -256,7 +266,7 @@ def relay(mem: LeaderMemory, meas: Measurements,
             vel=xp.where(t3, _at_followers(mem.vel, src), mem.vel),
             omega=xp.where(t3, _at_followers(mem.omega, src), mem.omega),
             age=xp.where(take, best_age, mem.age), known=mem.known | take)
-    return mem._replace(acc=acc), acc
+    return mem._replace(acc=acc)
 
 
 def remember(mem: LeaderMemory | None, meas: Measurements, dt: float,
@@ -265,4 +275,4 @@ def remember(mem: LeaderMemory | None, meas: Measurements, dt: float,
     "relay"`` or ``"relay-law"`` the neighbours' relayed estimates (:func:`relay`)."""
     _check_source(source)
     mem = update(mem, meas, dt)
-    return mem if source == "own" else relay(mem, meas)[0]
+    return mem if source == "own" else relay(mem, meas)
