@@ -346,3 +346,117 @@ def test_a_correction_gated_to_jammed_followers_leaves_linked_ones_the_law():
         Actor("flatten", 3, 16, residual=0.1, correction="bogus")
     with pytest.raises(ValidationError, match="correction"):
         PPOConfig(scenario="circle", correction="jammed")
+
+
+def test_a_law_per_scenario_flies_relay_reference_on_the_quadrotor():
+    """Known answer (``law_per_scenario``): an actor saved with the point mass's law
+    (tau 0.1 s, a pool's first member), its correction zeroed, given the quadrotor's own
+    constants (``1 / k_vel``) commands exactly what ``relay-reference`` commands on the
+    rigid body, step by step; on its saved constants it does not."""
+    from dataclasses import replace
+
+    from resform.control.classical import RelayReferenceController
+    from resform.learning.networks import law_constants
+    from resform.learning.policies import PolicyController
+    from resform.simulation.core import velocity_time_constant
+
+    base = load_scenario("val-04")
+    scen = base.with_(dynamics=replace(base.dynamics, model="quadrotor", preset="crazyflie"))
+    tau = velocity_time_constant(scen)
+    assert tau > 3 * base.dynamics.tau
+    gaps = {}
+    for own in (True, False):
+        actor = _relay_reference_actor(base, residual_source="memory")
+        law = law_constants(tau, scen.dynamics.v_max) if own else None
+        ctl = PolicyController(actor, "law", decision_period=5, dt=scen.dt,
+                               memory_source="relay-law", law_refresh=True, law=law)
+        gaps[own] = _stepwise_gap(scen, ctl, RelayReferenceController(scen), 60)
+    assert gaps[True] < 1e-5, gaps
+    assert gaps[False] > 1e-2, gaps
+
+
+def test_law_constants_per_row_equal_each_rows_own_law():
+    """``Actor(..., law)`` with ``[B, 4]`` constants: each row the action it gets alone with
+    its own ``[4]``; ``None`` is the saved ``law`` buffer."""
+    from resform.learning.networks import law_constants
+
+    scen = load_scenario("circle-no-attack")
+    actor = _relay_reference_actor(scen, residual_source="memory", correction="jammed")
+    with torch.no_grad():
+        actor.net.trunk[-1].bias.fill_(0.3)
+    x = torch.randn(3, 20) * 0.3
+    x[:, 9] = torch.tensor([1.0, 0.0, 0.0])
+    nbr, mask = torch.randn(3, scen.n_max, 6), torch.ones(3, scen.n_max, dtype=torch.bool)
+    laws = torch.stack([law_constants(t, v) for t, v in ((0.1, 3.0), (0.5, 3.0), (0.3, 1.5))])
+    with torch.no_grad():
+        rows = actor(x, nbr, mask, laws)
+        for i in range(3):
+            torch.testing.assert_close(rows[i], actor(x[i:i + 1], nbr[i:i + 1], mask[i:i + 1],
+                                                      laws[i])[0])
+        torch.testing.assert_close(actor(x, nbr, mask), actor(x, nbr, mask, actor.law))
+    assert float((rows[1] - rows[0]).abs().max()) > 1e-3
+
+
+def test_a_law_per_scenario_policy_trains_on_each_members_law_and_flies_control_law_tau(
+        tmp_path):
+    """``law_per_scenario`` through the pipeline: the trainer's law is the active pool
+    member's (a quadrotor member's ``1 / k_vel``), the evaluation controller takes its
+    scenario's, and the ONNX export has a ``law`` input that the flight runtime fills from
+    ``control.law_tau``, matching torch on the same constants."""
+    pytest.importorskip("onnxruntime")
+    from dataclasses import replace
+
+    from pydantic import ValidationError
+
+    from resform.deployment.export import export_onnx, onnx_metadata
+    from resform.deployment.flight_config import load_flight_config
+    from resform.deployment.policy import OnnxPolicy, load_flight_policy
+    from resform.learning.config import PPOConfig
+    from resform.learning.networks import law_constants
+    from resform.learning.policies import load_actor, load_policy_controller
+    from resform.learning.ppo import build_trainer, train_ppo
+    from resform.simulation.core import velocity_time_constant
+
+    pool = tmp_path / "pool.toml"
+    pool.write_text('name = "pool"\nmembers = ["circle", "dr-02"]\n')  # dr-02: a Tello
+    quad = "dr-02"
+    kw = dict(scenario=str(pool), encoder="gat", fuse="estimate", aux_coef=1.0, memory=True,
+              memory_source="relay-law", leader_acc=True, residual=0.02,
+              residual_law="reference", residual_source="memory", law_refresh=True,
+              correction="jammed", law_per_scenario=True, total_steps=192, n_envs=2,
+              horizon=8, sim="eager", batch_size=32, epochs=1, hidden=16, seed=0)
+    tr = build_trainer(PPOConfig(**kw))
+    seen = []
+    for u in range(2):
+        tr.update = u
+        tr._activate(u % len(tr.pool))
+        seen.append(float(tr.law_constants()[0]))
+    assert seen[0] == pytest.approx(0.1) and seen[1] == pytest.approx(1.0 / 1.8)
+    run = tmp_path / "run"
+    train_ppo(PPOConfig(**kw), run, progress=False)
+    actor, meta = load_actor(run)
+    assert meta["law_per_scenario"] == "1"
+    ctl = load_policy_controller("p", load_scenario(quad), run)
+    assert ctl.law is not None and float(ctl.law[0]) == pytest.approx(
+        velocity_time_constant(load_scenario(quad)))
+    assert load_policy_controller("p", load_scenario("circle"), run).law[0] == pytest.approx(0.1)
+
+    path = export_onnx(run, tmp_path / "p.onnx")
+    assert onnx_metadata(path)["law_input"] == "1"
+    cfg = load_flight_config("paper_flight")
+    cfg = cfg.with_(control=replace(cfg.control, law_tau=0.25),
+                    policy=replace(cfg.policy, source=str(path)))
+    pol = load_flight_policy(cfg)
+    assert isinstance(pol, OnnxPolicy) and pol.law is not None and pol.law[0] == 0.25
+    x = torch.randn(5, 20) * 0.3
+    x[:, 9] = torch.tensor([1.0, 0.0, 1.0, 0.0, 0.0])
+    x[:, 16] = torch.rand(5)
+    nbr, mask = torch.randn(5, pol.n_max, 6), torch.rand(5, pol.n_max) > 0.5
+    with torch.no_grad():
+        ref = actor(x, nbr, mask, law_constants(0.25, pol.v_max)).numpy()
+        saved = actor(x, nbr, mask).numpy()
+    got = pol(x.numpy(), nbr.numpy(), mask.numpy())
+    np.testing.assert_allclose(got, ref, atol=1e-5)
+    assert np.abs(got - saved).max() > 1e-3
+    with pytest.raises(ValidationError, match="law_per_scenario"):
+        PPOConfig(scenario="circle", law_per_scenario=True)

@@ -9,6 +9,11 @@ The exported graph has three inputs and one output, batch dimension dynamic:
 | ``nbr_mask`` | ``[batch, N_max]`` | bool | True where a neighbour row is real |
 | ``action`` | ``[batch, 4]`` | float32 | in [-1, 1]: v_cmd / v_max (xyz), yaw_rate / yaw_rate_max |
 
+A residual actor trained with ``law_per_scenario`` has a fourth input, ``law`` ``[4]``
+float32: its law's constants (tau, v_max, k_p, k_v;
+:func:`resform.learning.networks.law_constants`), which the flight runtime fills from the
+drones' ``control.law_tau`` (metadata ``law_input`` = 1, ``law_tau`` the training default).
+
 The file is self-contained (weights embedded, no ``.onnx.data`` side file). Its metadata
 (``metadata_props``) records the encoder, N_max, the decision period, the training
 ``v_max`` / ``yaw_rate_max`` the action is normalised by, the input layout version and
@@ -30,6 +35,7 @@ from resform.simulation.observation import OBS_NBR_DIM
 from resform.simulation.scenario import Dynamics
 
 INPUT_NAMES = ("self_obs", "nbr_obs", "nbr_mask")
+LAW_INPUT = "law"
 OUTPUT_NAME = "action"
 LAYOUT_VERSION = "resform-obs-1"
 
@@ -44,13 +50,20 @@ class _MeanAction(torch.nn.Module):
         return self.actor(self_obs, nbr_obs, nbr_mask)
 
 
+class _MeanActionWithLaw(_MeanAction):
+    def forward(self, self_obs: torch.Tensor, nbr_obs: torch.Tensor,  # type: ignore[override]
+                nbr_mask: torch.Tensor, law: torch.Tensor) -> torch.Tensor:
+        return self.actor(self_obs, nbr_obs, nbr_mask, law)
+
+
 def export_onnx(policy: str | Path, out: str | Path, opset: int = 18) -> Path:
     """Export ``policy`` (shipped name, policy or run directory) to one ``.onnx`` file."""
     import onnx
 
     actor, meta = load_actor(policy)
     n_max = int(meta["n_max"])
-    model = _MeanAction(actor).eval()
+    law_input = meta.get("law_per_scenario", "0") == "1"
+    model = (_MeanActionWithLaw if law_input else _MeanAction)(actor).eval()
     b = 3
     # o1 is [10], or [17] for a policy with leader memory, [20] with its leader acceleration
     # too (those columns computed outside the network, by the runtime, with
@@ -60,10 +73,15 @@ def export_onnx(policy: str | Path, out: str | Path, opset: int = 18) -> Path:
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     batch = torch.export.Dim("batch", min=1, max=1 << 20)
+    names, dynamic = list(INPUT_NAMES), [{0: batch}, {0: batch}, {0: batch}]
+    if law_input:  # one set of constants for the whole batch
+        example = (*example, actor.law.clone())
+        names.append(LAW_INPUT)
+        dynamic.append({})
     prog = torch.onnx.export(
-        model, example, dynamo=True, opset_version=opset, input_names=list(INPUT_NAMES),
-        output_names=[OUTPUT_NAME],
-        dynamic_shapes=({0: batch}, {0: batch}, {0: batch}), optimize=True, verbose=False)
+        model, example, dynamo=True, opset_version=opset, input_names=names,
+        output_names=[OUTPUT_NAME], dynamic_shapes=tuple(dynamic), optimize=True,
+        verbose=False)
     proto = prog.model_proto
     dyn = Dynamics()
     info = {"encoder": meta["encoder"], "n_max": str(n_max), "algo": meta.get("algo", ""),
@@ -73,6 +91,8 @@ def export_onnx(policy: str | Path, out: str | Path, opset: int = 18) -> Path:
             "leader_acc": meta.get("leader_acc", "0"),
             "law_refresh": meta.get("law_refresh", "0"),
             "correction": meta.get("correction", "always"),
+            "law_input": str(int(law_input)),
+            "law_tau": repr(float(actor.law[0])) if actor.residual > 0 else "",
             "v_max": meta.get("v_max", str(dyn.v_max)),
             "yaw_rate_max": meta.get("yaw_rate_max", str(dyn.yaw_rate_max)),
             "layout": LAYOUT_VERSION, "source": str(policy),

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from resform.control.laws import LAWS, MemoryLaw
+from resform.control.laws import KP, KV, LAWS, MemoryLaw
 from resform.deployment.errors import FlightError
 from resform.deployment.flight_config import FlightConfig
 
@@ -81,9 +81,14 @@ def resolve_policy_onnx(source: str | Path, cache_dir: str | Path | None = None)
 class OnnxPolicy:
     """The exported actor under onnxruntime (single-threaded by default): ``(self_obs [B, 10]
     (or [B, 17] with leader memory, ``memory``),
-    nbr_obs [B, n_max, 6], nbr_mask [B, n_max]) -> action [B, 4]`` in [-1, 1]."""
+    nbr_obs [B, n_max, 6], nbr_mask [B, n_max]) -> action [B, 4]`` in [-1, 1].
 
-    def __init__(self, path: str | Path, threads: int = 1) -> None:
+    A residual actor exported with a ``law`` input (``law_per_scenario``) gets its law's
+    constants from ``law_tau``, the drones' velocity-loop time constant (``control.law_tau``;
+    ``None``: the training default in the metadata), and the action's ``v_max``."""
+
+    def __init__(self, path: str | Path, threads: int = 1,
+                 law_tau: float | None = None) -> None:
         import onnxruntime as ort
 
         so = ort.SessionOptions()
@@ -114,13 +119,19 @@ class OnnxPolicy:
         self.self_dim = dim if isinstance(dim, int) else (
             10 + (7 if self.memory else 0) + (3 if self.leader_acc else 0))
         self.output = self.session.get_outputs()[0].name
+        self.law: np.ndarray | None = None
+        if "law" in inputs:
+            tau = float(self.metadata.get("law_tau", "0.1")) if law_tau is None else law_tau
+            self.law = np.array([tau, self.v_max, KP, KV], dtype=np.float32)
 
     def __call__(self, self_obs: np.ndarray, nbr_obs: np.ndarray,
                  nbr_mask: np.ndarray) -> np.ndarray:
-        return self.session.run([self.output], {
-            "self_obs": np.ascontiguousarray(self_obs, dtype=np.float32),
-            "nbr_obs": np.ascontiguousarray(nbr_obs, dtype=np.float32),
-            "nbr_mask": np.ascontiguousarray(nbr_mask, dtype=bool)})[0]
+        feed = {"self_obs": np.ascontiguousarray(self_obs, dtype=np.float32),
+                "nbr_obs": np.ascontiguousarray(nbr_obs, dtype=np.float32),
+                "nbr_mask": np.ascontiguousarray(nbr_mask, dtype=bool)}
+        if self.law is not None:
+            feed["law"] = self.law
+        return self.session.run([self.output], feed)[0]
 
 
 class LawPolicy:
@@ -158,7 +169,8 @@ class LawPolicy:
 def load_flight_policy(cfg: FlightConfig) -> OnnxPolicy | LawPolicy:
     """The policy a flight config names: a law of :data:`~resform.control.laws.LAWS`
     (``control.law_tau``, ticked at ``control.control_hz``) or an ONNX policy
-    (:func:`resolve_policy_onnx`)."""
+    (:func:`resolve_policy_onnx`; a ``law`` input, too, takes ``control.law_tau``)."""
     if cfg.policy.source in LAWS:
         return LawPolicy(cfg.policy.source, cfg.control.law_tau, 1.0 / cfg.control.control_hz)
-    return OnnxPolicy(resolve_policy_onnx(cfg.policy.source, cfg.policy.onnx_cache))
+    return OnnxPolicy(resolve_policy_onnx(cfg.policy.source, cfg.policy.onnx_cache),
+                      law_tau=cfg.control.law_tau)

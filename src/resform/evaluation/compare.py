@@ -219,6 +219,14 @@ VARIANTS: dict[str, dict[str, Any]] = {
 VARIANTS["gat-relay-law-dr"] = {**VARIANTS["gat-relay-ref-mem-fresh-dr"],
                                 "memory_source": "relay-law"}
 VARIANTS["gat-relay-law-jam-dr"] = {**VARIANTS["gat-relay-law-dr"], "correction": "jammed"}
+# the shipped gat-dr (gat-relay-law-jam-dr) flew the point mass's law (tau 0.1 s, the
+# pool's first member) on the pool's quadrotor members too, whose velocity loop is 5x
+# slower (1 / k_vel = 0.5-0.56 s), where relay-reference takes each scenario's own: 2x
+# its error on the quadrotor cells. law_per_scenario gives the residual law each
+# scenario's own drones' tau and v_max, in training and evaluation; it differs from
+# gat-relay-law-jam-dr in that only.
+VARIANTS["gat-relay-law-jam-own-dr"] = {**VARIANTS["gat-relay-law-jam-dr"],
+                                        "law_per_scenario": True}
 #: The displacement law on a link estimator fitted by regression, one per encoder.
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",
                                       "est-flatten": "flatten"}

@@ -175,6 +175,11 @@ class PPOConfig(_Config):
                            "every simulator step; the executed action is the held one plus "
                            "the law's change since the decision (Actor.law_on_observation), "
                            "the learned correction and the exploration noise stay held")
+    law_per_scenario: bool = _f(
+        False, "residual actors (ours, issue 14): the law's tau and v_max are each "
+        "scenario's own drones' (in training the active pool member's, in evaluation the "
+        "scenario's, in flight control.law_tau), as the classical controllers take them; "
+        "false: the first pool member's for every scenario, saved with the weights")
     reward_error: Literal["squared", "linear"] = _f(
         "squared", "the formation term of the reward: squared, the paper's -e_i^2 / T_max; "
         "linear (ours, issue 14): -e_i / T_max, so that a follower metres off (a blackout, "
@@ -203,6 +208,9 @@ class PPOConfig(_Config):
         if self.correction == "jammed" and not self.residual > 0:
             raise ValueError("config field 'correction': 'jammed' gates the residual actor's "
                              f"correction, so it needs residual > 0 (residual is {self.residual})")
+        if self.law_per_scenario and not self.residual > 0:
+            raise ValueError("config field 'law_per_scenario': sets the residual actor's law "
+                             f"constants, so it needs residual > 0 (residual is {self.residual})")
         if self.law_refresh and not self.residual > 0:
             raise ValueError("config field 'law_refresh': refreshes the residual actor's law, "
                              f"so it needs residual > 0 (residual is {self.residual})")

@@ -344,9 +344,10 @@ def displacement_action(ego_vel: torch.Tensor, link: torch.Tensor, law: torch.Te
     costs a steady slot error of ``|a_1| / k_p`` on a turning path (0.33 m at 2 m/s^2).
 
     Shapes: ego_vel ``[..., 3]``, link ``[..., 6]`` (slot error e_i, leader velocity v_1),
-    law ``[4]`` (tau, v_max, k_p, k_v), leader_acc ``[..., 3]`` -> ``[..., 4]``.
+    law ``[4]`` or per row ``[..., 4]`` (tau, v_max, k_p, k_v; :func:`law_constants`),
+    leader_acc ``[..., 3]`` -> ``[..., 4]``.
     """
-    tau, v_max, kp, kv = law.unbind()
+    tau, v_max, kp, kv = law[..., 0:1], law[..., 1:2], law[..., 2:3], law[..., 3:4]
     err, v1 = link[..., 0:3], link[..., 3:6]
     a = -kv * (ego_vel - v1) - kp * err
     if leader_acc is not None:
@@ -373,13 +374,21 @@ def reference_action(ego_vel: torch.Tensor, link: torch.Tensor, law: torch.Tenso
 
     Shapes: as :func:`displacement_action`.
     """
-    tau, v_max = law[0], law[1]
+    tau, v_max = law[..., 0:1], law[..., 1:2]
     err, v1 = link[..., 0:3], link[..., 3:6]
     v_cmd = v1 - err / (4.0 * tau)
     if leader_acc is not None:
         v_cmd = v_cmd + tau * leader_acc
     return torch.cat([(v_cmd / v_max).clamp(-1.0, 1.0), torch.zeros_like(ego_vel[..., :1])],
                      dim=-1)
+
+
+def law_constants(tau: float, v_max: float) -> torch.Tensor:
+    """A residual actor's law constants ``[4]``: (tau, v_max, k_p, k_v), the gains
+    :mod:`resform.control.classical`'s. ``tau``: the drones' velocity-loop time constant
+    (:func:`resform.simulation.core.velocity_time_constant`); ``v_max``: the speed the
+    action is normalised by."""
+    return torch.tensor([float(tau), float(v_max), KP, KV])
 
 
 #: The laws a residual actor can build on (``PPOConfig.residual_law``).
@@ -403,7 +412,9 @@ class Actor(nn.Module):
     plus a bounded learned correction; ``residual_law = "reference"``: the velocity-reference
     law of :func:`reference_action` instead. ``tau`` and ``v_max`` are the
     training scenario's (saved with the weights as the ``law`` buffer); the gains are
-    :mod:`resform.control.classical`'s.
+    :mod:`resform.control.classical`'s. :meth:`forward` and :meth:`law_on_observation`
+    take other constants as ``law`` (``PPOConfig.law_per_scenario``: each scenario's own
+    drones', :func:`law_constants`).
     """
 
     def __init__(self, encoder: str, n_max: int, hidden: int = 256,
@@ -436,32 +447,37 @@ class Actor(nn.Module):
             raise ValueError(f"correction must be one of {CORRECTIONS}, not {correction!r}")
         self.correction = correction
         if self.residual > 0:
-            self.register_buffer("law", torch.tensor([tau, v_max, KP, KV]))
+            self.register_buffer("law", law_constants(tau, v_max))
 
-    def forward(self, self_obs: torch.Tensor, nbr: torch.Tensor,
-                mask: torch.Tensor) -> torch.Tensor:
-        """The deterministic (mean) action ``[..., 4]`` in [-1, 1]."""
+    def forward(self, self_obs: torch.Tensor, nbr: torch.Tensor, mask: torch.Tensor,
+                law: torch.Tensor | None = None) -> torch.Tensor:
+        """The deterministic (mean) action ``[..., 4]`` in [-1, 1]. ``law``: a residual
+        actor's law constants ``[4]`` (or ``[..., 4]`` per row, :func:`law_constants`) in
+        place of the saved ones (``self.law``)."""
         if self.residual <= 0:
             return torch.tanh(self.net(self_obs, nbr, mask))
+        law = self.law if law is None else law
         if self.residual_source == "memory":
             out = self.net(self_obs, nbr, mask)
-            base = self.law_on_observation(self_obs)
+            base = self.law_on_observation(self_obs, law)
         else:
             out, link = self.net(self_obs, nbr, mask, with_link=True)
             acc = self_obs[..., ACC_COLUMNS] if self.net.leader_acc else None
-            base = RESIDUAL_LAWS[self.residual_law](self_obs[..., 0:3], link, self.law, acc)
+            base = RESIDUAL_LAWS[self.residual_law](self_obs[..., 0:3], link, law, acc)
         corr = torch.tanh(out)
         if self.correction == "jammed":  # linked: the law alone, as precise as it is
             corr = corr * (self_obs[..., LINK_FLAG:LINK_FLAG + 1] < 0.5).to(corr.dtype)
         return (base + self.residual * corr).clamp(-1.0, 1.0)
 
-    def law_on_observation(self, self_obs: torch.Tensor) -> torch.Tensor:
+    def law_on_observation(self, self_obs: torch.Tensor,
+                           law: torch.Tensor | None = None) -> torch.Tensor:
         """The residual's law on o1's own leader data, without the network
         (``PPOConfig.law_refresh``): the link fields where linked; with ``memory``, the
         remembered (or relayed) fields where jammed (before any sample they are the blanked
         link fields, zeros; with ``memory_source = "relay-law"`` the blanked link's -p*_1i).
 
-        Shapes: self_obs ``[..., D]`` (raw, as fed to :meth:`forward`) -> ``[..., 4]``."""
+        Shapes: self_obs ``[..., D]`` (raw, as fed to :meth:`forward`), law as there
+        -> ``[..., 4]``."""
         if self.residual <= 0:
             raise ValueError("law_on_observation: not a residual actor (residual = 0)")
         link = self_obs[..., LINK_FIELDS]
@@ -470,7 +486,8 @@ class Actor(nn.Module):
             jammed = self_obs[..., LINK_FLAG:LINK_FLAG + 1] < 0.5
             link = torch.where(jammed, remembered, link)
         acc = self_obs[..., ACC_COLUMNS] if self.net.leader_acc else None
-        return RESIDUAL_LAWS[self.residual_law](self_obs[..., 0:3], link, self.law, acc)
+        return RESIDUAL_LAWS[self.residual_law](self_obs[..., 0:3], link,
+                                                self.law if law is None else law, acc)
 
 
 class Critic(nn.Module):

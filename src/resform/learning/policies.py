@@ -24,8 +24,9 @@ from resform.learning.locate import (  # noqa: F401 - re-exported
     shipped_dir,
     shipped_policy_names,
 )
-from resform.learning.networks import Actor
+from resform.learning.networks import Actor, law_constants
 from resform.simulation import memory as leader_memory
+from resform.simulation.core import velocity_time_constant
 from resform.simulation.observation import OBS_NBR_DIM, Measurements, PolicyObservation
 from resform.simulation.scenario import Scenario
 
@@ -109,11 +110,16 @@ class PolicyController:
     ``law_refresh`` (``PPOConfig.law_refresh``, a residual actor): between decisions the
     held action's law part follows each call's observation
     (:meth:`~resform.learning.networks.Actor.law_on_observation`), as in training.
+
+    ``law`` (a residual actor): its law's constants ``[4]``
+    (:func:`~resform.learning.networks.law_constants`) in place of the saved ones;
+    :func:`load_policy_controller` gives the scenario's own with ``law_per_scenario``.
     """
 
     def __init__(self, actor: Actor, name: str = "policy", decision_period: int = 1,
                  n_max: int | None = None, dt: float | None = None,
-                 memory_source: str = "own", law_refresh: bool = False) -> None:
+                 memory_source: str = "own", law_refresh: bool = False,
+                 law: torch.Tensor | None = None) -> None:
         self.actor = actor
         self.name = name
         self.decision_period = max(1, int(decision_period))
@@ -125,6 +131,7 @@ class PolicyController:
         self.dt = dt
         self.memory_source = memory_source
         self.law_refresh = bool(law_refresh)
+        self.law = law
         self.reset()
 
     def reset(self) -> None:
@@ -146,15 +153,15 @@ class PolicyController:
             nbr, mask = obs.nbr_obs, obs.nbr_mask
             if self.n_max is not None:
                 nbr, mask = fit_neighbour_buffer(nbr, mask, self.n_max)
-            self._held = self.actor(self_obs, nbr, mask)
+            self._held = self.actor(self_obs, nbr, mask, self.law)
             self._calls += 1
             if self.law_refresh:
-                self._law0 = self.actor.law_on_observation(self_obs)
+                self._law0 = self.actor.law_on_observation(self_obs, self.law)
             return self._held
         self._calls += 1
         if self.law_refresh:
             assert self._law0 is not None
-            return (self._held + self.actor.law_on_observation(self_obs) - self._law0
+            return (self._held + self.actor.law_on_observation(self_obs, self.law) - self._law0
                     ).clamp(-1.0, 1.0)
         return self._held
 
@@ -164,9 +171,13 @@ def load_policy_controller(name: str, scenario: Scenario,
     """The policy ``name`` (or the one in ``policy_dir``) as a controller for ``scenario``,
     any swarm size: its neighbour buffer is fitted to the policy's training ``n_max``
     (:class:`PolicyController`). ``scenario`` is not needed for that (the buffer is fitted
-    at every call) and is kept for the callers."""
+    at every call); with ``law_per_scenario`` its drones' velocity-loop time constant and
+    ``v_max`` are the residual law's."""
     actor, meta = load_actor(policy_dir if policy_dir is not None else name)
+    law = None
+    if meta.get("law_per_scenario", "0") == "1":
+        law = law_constants(velocity_time_constant(scenario), scenario.dynamics.v_max)
     return PolicyController(actor, name, int(meta.get("decision_period", "1")),
                             n_max=int(meta["n_max"]), dt=scenario.dt,
                             memory_source=meta.get("memory_source", "own"),
-                            law_refresh=meta.get("law_refresh", "0") == "1")
+                            law_refresh=meta.get("law_refresh", "0") == "1", law=law)

@@ -62,7 +62,7 @@ from tqdm import tqdm
 
 from resform.learning.checkpoint import flatten_optimizer, restore_optimizer
 from resform.learning.config import ConfigError, PPOConfig
-from resform.learning.networks import LINK_FLAG, Actor, Critic
+from resform.learning.networks import LINK_FLAG, Actor, Critic, law_constants
 from resform.learning.policies import fit_neighbour_buffer
 from resform.learning.runs import (
     NO_EPISODE_YET,
@@ -294,6 +294,15 @@ class Trainer:
             self._store_member()
             self._load_member(k)
 
+    def law_constants(self) -> torch.Tensor | None:
+        """The residual law's constants for the active member's drones with
+        ``cfg.law_per_scenario`` (:func:`~resform.learning.networks.law_constants`), else
+        ``None``: the actor's saved ones (the first member's)."""
+        if not self.cfg.law_per_scenario:
+            return None
+        scen = self.params.scenario
+        return law_constants(velocity_time_constant(scen), scen.dynamics.v_max)
+
     def _fit(self, nbr: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return fit_neighbour_buffer(nbr, mask, self.n_max)
 
@@ -413,13 +422,14 @@ class Trainer:
             buf["aux_mask"] = torch.zeros_like(buf["nbr_mask"])
         log_std = self.exploration_log_std()
         std = log_std.exp()
+        law = self.law_constants()
         with torch.inference_mode():
             value = self._values(self._obs())
         dp = cfg.decision_period
         for t in range(H):
             obs = self._obs()
             with torch.inference_mode():
-                mean = self.actor(obs.self_obs, obs.nbr_obs, obs.nbr_mask)
+                mean = self.actor(obs.self_obs, obs.nbr_obs, obs.nbr_mask, law)
             eps = torch.randn(mean.shape, generator=self.sample_gen)
             action = mean + std * eps
             buf["self_obs"][t] = obs.self_obs.reshape(n, -1)
@@ -444,14 +454,14 @@ class Trainer:
             # of the environment: the sampled action and its log-probability are unchanged).
             if cfg.law_refresh:
                 with torch.inference_mode():
-                    law0 = self.actor.law_on_observation(obs.self_obs)
+                    law0 = self.actor.law_on_observation(obs.self_obs, law)
             r_sum = torch.zeros(B, F)
             for k in range(dp):
                 executed = action
                 if cfg.law_refresh and k > 0:
                     with torch.inference_mode():
                         executed = action + self.actor.law_on_observation(
-                            self._self_obs()) - law0
+                            self._self_obs(), law) - law0
                 self.out = self.step_fn(self.params, self.out.state, executed)
                 self._remember()
                 r = self.out.reward
@@ -495,6 +505,7 @@ class Trainer:
         beta = linear_decay(cfg.entropy_beta, 1e-5, frac, cfg.lr_schedule)
         for g in self.opt.param_groups:
             g["lr"] = lr
+        law = self.law_constants()  # the member the buffer was collected on is still active
         adv, ret = compute_gae(buf["reward"], buf["value"], buf["next_value"], buf["cut"],
                                cfg.gamma, cfg.gae_lambda)
         flat = {k: v.reshape(-1, *v.shape[2:]) for k, v in buf.items()}
@@ -513,7 +524,7 @@ class Trainer:
             for s in range(0, N - cfg.batch_size + 1, cfg.batch_size):
                 b = {k: flat[k][perm[s:s + cfg.batch_size]] for k in keys}
                 obs = (b["self_obs"], b["nbr_obs"], b["nbr_mask"])
-                mean = self.actor(*obs)
+                mean = self.actor(*obs, law)
                 log_std = self.exploration_log_std()
                 logp = gaussian_log_prob(mean, log_std, b["action"])
                 ent = gaussian_entropy(log_std).expand(logp.shape[0])
@@ -557,6 +568,7 @@ class Trainer:
                 "residual_source": self.cfg.residual_source,
                 "correction": self.cfg.correction,
                 "law_refresh": str(int(self.cfg.law_refresh)),
+                "law_per_scenario": str(int(self.cfg.law_per_scenario)),
                 "decision_period": str(self.cfg.decision_period),
                 "normalize": str(int(self.cfg.normalize)),
                 "v_max": str(self.params.scenario.dynamics.v_max),
