@@ -460,3 +460,30 @@ def test_a_law_per_scenario_policy_trains_on_each_members_law_and_flies_control_
     assert np.abs(got - saved).max() > 1e-3
     with pytest.raises(ValidationError, match="law_per_scenario"):
         PPOConfig(scenario="circle", law_per_scenario=True)
+
+
+def test_residual_noise_explores_in_the_correction_s_units():
+    """``residual_noise``: the trainer's exploration std is ``residual`` times the one it
+    has without (the same schedule and cap), and the rollout's actions spread that much
+    about the mean; it needs a residual."""
+    from pydantic import ValidationError
+
+    from resform.learning.config import PPOConfig
+    from resform.learning.ppo import build_trainer
+
+    kw = dict(scenario="circle", encoder="gat", fuse="estimate", aux_coef=1.0, residual=0.02,
+              total_steps=96, n_envs=2, horizon=8, sim="eager", batch_size=32, epochs=1,
+              hidden=16, seed=0, std_final=0.05, normalize=False)  # the rollout's mean
+    plain = build_trainer(PPOConfig(**kw))
+    scaled = build_trainer(PPOConfig(**kw, residual_noise=True))
+    torch.testing.assert_close(scaled.exploration_log_std().exp(),
+                               0.02 * plain.exploration_log_std().exp())
+    buf = scaled.collect()
+    obs = (buf["self_obs"], buf["nbr_obs"].flatten(2, 2), buf["nbr_mask"])
+    with torch.no_grad():
+        mean = scaled.actor(*obs)
+    spread = float((buf["action"] - mean).std())
+    expected = float(scaled.exploration_log_std().detach().exp().mean())
+    assert 0.7 * expected < spread < 1.3 * expected
+    with pytest.raises(ValidationError, match="residual_noise"):
+        PPOConfig(scenario="circle", residual_noise=True)

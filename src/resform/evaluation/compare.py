@@ -227,6 +227,14 @@ VARIANTS["gat-relay-law-jam-dr"] = {**VARIANTS["gat-relay-law-dr"], "correction"
 # gat-relay-law-jam-dr in that only.
 VARIANTS["gat-relay-law-jam-own-dr"] = {**VARIANTS["gat-relay-law-jam-dr"],
                                         "law_per_scenario": True}
+# the shipped gat-dr's correction sat at its bound (|tanh| > 0.9) on a third to three
+# fifths of the jammed rows of every validation scenario, and netted nothing: its
+# exploration noise (std_final 0.05 of v_max) is 2.5x wider than the correction can reach
+# (residual 0.02), so the advantages score deviations it cannot make and push it to the
+# bound. residual_noise explores in the correction's own units; it differs from
+# gat-relay-law-jam-own-dr in that only.
+VARIANTS["gat-relay-law-jam-own-noise-dr"] = {**VARIANTS["gat-relay-law-jam-own-dr"],
+                                              "residual_noise": True}
 #: The displacement law on a link estimator fitted by regression, one per encoder.
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",
                                       "est-flatten": "flatten"}

@@ -175,6 +175,12 @@ class PPOConfig(_Config):
                            "every simulator step; the executed action is the held one plus "
                            "the law's change since the decision (Actor.law_on_observation), "
                            "the learned correction and the exploration noise stay held")
+    residual_noise: bool = _f(
+        False, "residual actors (ours, issue 14): the exploration std (init_log_std, "
+        "std_final) is in units of the correction's bound, residual x v_max, instead of "
+        "v_max: with residual = 0.02 and std_final = 0.05 the final noise is 0.001 of v_max, "
+        "not 2.5x more than the correction can reach; the advantages then score deviations "
+        "the correction can make, rather than push it to its bound")
     law_per_scenario: bool = _f(
         False, "residual actors (ours, issue 14): the law's tau and v_max are each "
         "scenario's own drones' (in training the active pool member's, in evaluation the "
@@ -208,6 +214,10 @@ class PPOConfig(_Config):
         if self.correction == "jammed" and not self.residual > 0:
             raise ValueError("config field 'correction': 'jammed' gates the residual actor's "
                              f"correction, so it needs residual > 0 (residual is {self.residual})")
+        if self.residual_noise and not self.residual > 0:
+            raise ValueError("config field 'residual_noise': scales the exploration by the "
+                             f"residual's bound, so it needs residual > 0 (residual is "
+                             f"{self.residual})")
         if self.law_per_scenario and not self.residual > 0:
             raise ValueError("config field 'law_per_scenario': sets the residual actor's law "
                              f"constants, so it needs residual > 0 (residual is {self.residual})")

@@ -311,8 +311,11 @@ class Trainer:
         within an iteration (``steps_done`` moves after the update), so the rollout's and
         the update's log-probabilities use the same value."""
         frac = self.steps_done / max(self.cfg.total_steps, 1)
-        return capped_log_std(self.actor.log_std, self.cfg.init_log_std, self.cfg.std_final,
-                              frac)
+        log_std = capped_log_std(self.actor.log_std, self.cfg.init_log_std, self.cfg.std_final,
+                                 frac)
+        if self.cfg.residual_noise:  # in the units of the bounded correction
+            log_std = log_std + math.log(self.cfg.residual)
+        return log_std
 
     # -- environment -----------------------------------------------------------------
 
