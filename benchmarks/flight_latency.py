@@ -74,7 +74,8 @@ def main(argv: list[str] | None = None) -> int:
         policy = LawPolicy(source, cfg.control.law_tau, 1.0 / cfg.control.control_hz)
     else:
         policy = OnnxPolicy(onnx_path if source == "linear test policy"
-                            else resolve_policy_onnx(source), threads=1)
+                            else resolve_policy_onnx(source), threads=1,
+                            law_tau=cfg.control.law_tau)
     base = np.array([0.0, -1.5, 1.0]) + np.asarray(cfg.offsets_all)
     rng = np.random.default_rng(0)
     t0 = time.monotonic()

@@ -43,7 +43,9 @@ def saturation(name: str, policy_dir: str | None, scenario: str, seed: int, epis
     for _ in range(min(steps, scen.episode_steps)):
         action = ctl(out.meas, out.obs)
         if seen:
-            corr = torch.tanh(seen.pop())[..., :3][~out.meas.link_up]
+            raw = seen.pop()
+            raw = raw[0] if isinstance(raw, tuple) else raw  # (out, link) with fuse estimate
+            corr = torch.tanh(raw)[..., :3][~out.meas.link_up]
             total += float(corr.abs().sum())
             above += int((corr.abs() > 0.9).sum())
             n += corr.numel()

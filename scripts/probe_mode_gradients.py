@@ -61,7 +61,8 @@ def main() -> int:
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         grads = []
         for sel in (jammed, ~jammed):
-            mean = tr.actor(flat["self_obs"][sel], flat["nbr_obs"][sel], flat["nbr_mask"][sel])
+            mean = tr.actor(flat["self_obs"][sel], flat["nbr_obs"][sel], flat["nbr_mask"][sel],
+                            tr.law_constants())
             logp = gaussian_log_prob(mean, tr.exploration_log_std(), flat["action"][sel])
             loss = -(logp * adv[sel]).sum() / adv.numel()
             g = torch.autograd.grad(loss, trunk)

@@ -187,3 +187,67 @@ def test_linear_reward_replaces_only_the_squared_error_per_member(pool_file):
         torch.testing.assert_close(b["reward"], a["reward"] + (e * e - e) / T)
         for tr in (sq, lin):
             tr.update += 1
+
+
+@pytest.fixture
+def pool_two_drones(tmp_path):
+    """``pool_file`` with the second member's point mass 3x slower (tau 0.3 s)."""
+    (tmp_path / "t3.toml").write_text(TINY3)
+    (tmp_path / "t5.toml").write_text(TINY5 + "[dynamics]\ntau = 0.3\n")
+    p = tmp_path / "pool.toml"
+    p.write_text('name = "tiny-pool"\nmembers = ["t3.toml", "t5.toml"]\n')
+    return str(p)
+
+
+LAW_PER_SCENARIO = {"fuse": "estimate", "aux_coef": 1.0, "memory": True,
+                    "memory_source": "relay-law", "leader_acc": True, "residual": 0.02,
+                    "residual_law": "reference", "residual_source": "memory",
+                    "law_refresh": True, "correction": "jammed", "law_per_scenario": True,
+                    "residual_noise": True}
+
+
+def test_law_per_scenario_gives_each_update_its_members_law(pool_two_drones):
+    """``law_per_scenario``: the rollout and the update of each update pass the actor the
+    constants of the member it collects on (tau 0.1, then 0.3, then 0.1)."""
+    from resform.learning.ppo import build_trainer
+
+    tr = build_trainer(_cfg(pool_two_drones, 10_000, **LAW_PER_SCENARIO))
+    seen: list[tuple[str, float]] = []
+    inner = tr.actor.forward
+
+    def spy(self_obs, nbr, mask, law=None):  # noqa: ANN001, ANN202
+        seen.append((phase, float("nan") if law is None else float(law[0])))
+        return inner(self_obs, nbr, mask, law)
+
+    tr.actor.forward = spy
+    taus = []
+    for _ in range(3):
+        phase = "collect"
+        buf = tr.collect()
+        phase = "update"
+        tr.update_policy(buf)
+        taus.append({p: sorted({t for q, t in seen if q == p}) for p in ("collect", "update")})
+        seen.clear()
+        tr.update += 1
+    assert taus == [{"collect": [pytest.approx(t)], "update": [pytest.approx(t)]}
+                    for t in (0.1, 0.3, 0.1)]
+
+
+def test_exact_resume_with_a_pool_of_two_drone_models(pool_two_drones, tmp_path):
+    """The same as :func:`test_exact_resume_with_a_pool` with each member's own law
+    (``law_per_scenario``) and the noise in the correction's units: stopped after member
+    0 of the second round, resumed, equal to the bit."""
+    from resform.learning.checkpoint import load_policy_file
+    from resform.learning.ppo import train_ppo
+    from resform.learning.train import resume_run
+
+    steps = 96 * 6
+    full, part = tmp_path / "full", tmp_path / "part"
+    cfg = _cfg(pool_two_drones, steps, **LAW_PER_SCENARIO)
+    train_ppo(cfg, full, progress=False)
+    train_ppo(cfg, part, stop_after=96 * 2 + 1, progress=False)
+    resume_run(part, progress=False)
+    a = load_policy_file(full / "final" / "policy.safetensors")
+    b = load_policy_file(part / "final" / "policy.safetensors")
+    assert a[1]["law_per_scenario"] == "1"
+    assert a[0].keys() == b[0].keys() and all(torch.equal(a[0][k], b[0][k]) for k in a[0])

@@ -394,7 +394,8 @@ def test_law_constants_per_row_equal_each_rows_own_law():
             torch.testing.assert_close(rows[i], actor(x[i:i + 1], nbr[i:i + 1], mask[i:i + 1],
                                                       laws[i])[0])
         torch.testing.assert_close(actor(x, nbr, mask), actor(x, nbr, mask, actor.law))
-    assert float((rows[1] - rows[0]).abs().max()) > 1e-3
+        same = actor(x, nbr, mask, laws[0])
+    assert float((rows[1:] - same[1:]).abs().max()) > 1e-3  # the constants matter
 
 
 def test_a_law_per_scenario_policy_trains_on_each_members_law_and_flies_control_law_tau(
@@ -479,7 +480,7 @@ def test_residual_noise_explores_in_the_correction_s_units():
     torch.testing.assert_close(scaled.exploration_log_std().exp(),
                                0.02 * plain.exploration_log_std().exp())
     buf = scaled.collect()
-    obs = (buf["self_obs"], buf["nbr_obs"].flatten(2, 2), buf["nbr_mask"])
+    obs = (buf["self_obs"], buf["nbr_obs"], buf["nbr_mask"])
     with torch.no_grad():
         mean = scaled.actor(*obs)
     spread = float((buf["action"] - mean).std())

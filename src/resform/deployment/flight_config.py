@@ -139,7 +139,8 @@ class ControlConfig:
     (p*_1 - p_1)``, position hold ``v = hold_kp (p_hold - p)``, heading hold ``yaw_rate =
     -yaw_kp wrap(yaw - yaw_hold)`` and the velocity estimate's low-pass time constant.
     ``law_tau``: the drones' velocity-loop time constant (s) a learning-free law assumes
-    (``policy.source`` a law); 0.1 s is the simulator's point mass."""
+    (``policy.source`` a law), and the law constant of an ONNX policy with a ``law`` input
+    (trained with ``law_per_scenario``); 0.1 s is the simulator's point mass."""
 
     control_hz: float = 30.0
     leader_kp: float = 1.5
