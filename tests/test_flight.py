@@ -509,13 +509,13 @@ def test_nominal_paper_flight_with_gat_dr(rig_factory) -> None:
     velocity-reference law on the relayed memory, fed exactly ``relay-reference``'s
     inputs, plus a bounded learned correction on jammed followers only, run every tick).
 
-    Measured (2026-12-22, 3 flights, the ``gat-relay-law-jam-dr`` pick): the linked f3-f5
-    mean 0.023-0.028 m, max 0.031-0.041 m after 2 s, as ``relay-reference`` (above): they
-    fly its law alone. Bounds as there: mean < 0.06 m, < 0.08 m after 2 s. The blind f2
-    is not bounded: it is lost as under ``relay-reference``, worse (mean 1.94-1.95 m, max
-    4.87-4.89 m, jammed 80 % of the mission), where the ``gat-dr`` shipped before it (the
-    correction on every follower, commit ``9910019``) held it at 0.040-0.049 m mean
-    (``docs/flight.md``).
+    Measured (2026-12-22, 3 flights, the ``gat-relay-law-jam-own-noise-dr`` pick): the
+    linked f3-f5 mean 0.023-0.028 m, max 0.036-0.041 m after 2 s, as ``relay-reference``
+    (above): they fly its law alone. The blind f2 (its only neighbour at d_c, jammed 51 %
+    of the mission) mean 0.028-0.030 m, max 0.032-0.039 m after 2 s, where
+    ``relay-reference`` loses it (0.25-1.29 m) and so did the ``gat-dr`` shipped just
+    before (1.94-1.95 m, ``docs/flight.md``). Bounds: linked mean < 0.06 m, < 0.08 m after
+    2 s; f2 mean < 0.08 m, < 0.12 m after 2 s.
     """
     from resform.learning.locate import shipped_policy_names
 
@@ -525,6 +525,7 @@ def test_nominal_paper_flight_with_gat_dr(rig_factory) -> None:
         rig_factory, OnnxPolicy(resolve_policy_onnx("gat-dr")), "gat-dr")
     assert att[:, 0].mean() > 0.1 and not att[:, 1:].any()
     assert (mean[1:] < 0.06).all() and (late[1:] < 0.08).all(), (mean, late)
+    assert mean[0] < 0.08 and late[0] < 0.12, (mean, late)
     assert res.overruns <= 0.05 * res.ticks
 
 
