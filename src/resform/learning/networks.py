@@ -24,9 +24,10 @@ from torch import nn
 
 from resform.control.classical import KP, KV
 from resform.learning.encoders import make_encoder
-from resform.simulation.core import ACTION_DIM
+from resform.simulation.core import ACTION_DIM, velocity_time_constant
 from resform.simulation.memory import ACC_DIM, MEMORY_DIM
 from resform.simulation.observation import OBS_NBR_DIM, OBS_SELF_DIM
+from resform.simulation.scenario import Scenario
 
 
 def mlp(in_dim: int, hidden: int, out_dim: int, layers: int = 2) -> nn.Sequential:
@@ -389,6 +390,13 @@ def law_constants(tau: float, v_max: float) -> torch.Tensor:
     (:func:`resform.simulation.core.velocity_time_constant`); ``v_max``: the speed the
     action is normalised by."""
     return torch.tensor([float(tau), float(v_max), KP, KV])
+
+
+def scenario_law_constants(scen: Scenario) -> torch.Tensor:
+    """:func:`law_constants` of ``scen``'s drones (``PPOConfig.law_per_scenario``): their
+    velocity-loop time constant (:func:`~resform.simulation.core.velocity_time_constant`)
+    and ``dynamics.v_max``."""
+    return law_constants(velocity_time_constant(scen), scen.dynamics.v_max)
 
 
 #: The laws a residual actor can build on (``PPOConfig.residual_law``).

@@ -24,9 +24,8 @@ from resform.learning.locate import (  # noqa: F401 - re-exported
     shipped_dir,
     shipped_policy_names,
 )
-from resform.learning.networks import Actor, law_constants
+from resform.learning.networks import Actor, scenario_law_constants
 from resform.simulation import memory as leader_memory
-from resform.simulation.core import velocity_time_constant
 from resform.simulation.observation import OBS_NBR_DIM, Measurements, PolicyObservation
 from resform.simulation.scenario import Scenario
 
@@ -174,9 +173,8 @@ def load_policy_controller(name: str, scenario: Scenario,
     at every call); with ``law_per_scenario`` its drones' velocity-loop time constant and
     ``v_max`` are the residual law's."""
     actor, meta = load_actor(policy_dir if policy_dir is not None else name)
-    law = None
-    if meta.get("law_per_scenario", "0") == "1":
-        law = law_constants(velocity_time_constant(scenario), scenario.dynamics.v_max)
+    own_law = meta.get("law_per_scenario", "0") == "1"
+    law = scenario_law_constants(scenario) if own_law else None
     return PolicyController(actor, name, int(meta.get("decision_period", "1")),
                             n_max=int(meta["n_max"]), dt=scenario.dt,
                             memory_source=meta.get("memory_source", "own"),

@@ -62,7 +62,7 @@ from tqdm import tqdm
 
 from resform.learning.checkpoint import flatten_optimizer, restore_optimizer
 from resform.learning.config import ConfigError, PPOConfig
-from resform.learning.networks import LINK_FLAG, Actor, Critic, law_constants
+from resform.learning.networks import LINK_FLAG, Actor, Critic, scenario_law_constants
 from resform.learning.policies import fit_neighbour_buffer
 from resform.learning.runs import (
     NO_EPISODE_YET,
@@ -296,12 +296,9 @@ class Trainer:
 
     def law_constants(self) -> torch.Tensor | None:
         """The residual law's constants for the active member's drones with
-        ``cfg.law_per_scenario`` (:func:`~resform.learning.networks.law_constants`), else
+        ``cfg.law_per_scenario`` (:func:`~resform.learning.networks.scenario_law_constants`), else
         ``None``: the actor's saved ones (the first member's)."""
-        if not self.cfg.law_per_scenario:
-            return None
-        scen = self.params.scenario
-        return law_constants(velocity_time_constant(scen), scen.dynamics.v_max)
+        return scenario_law_constants(self.params.scenario) if self.cfg.law_per_scenario else None
 
     def _fit(self, nbr: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return fit_neighbour_buffer(nbr, mask, self.n_max)
