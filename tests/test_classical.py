@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from conftest import make_scenario
 
@@ -261,7 +262,8 @@ def test_relay_displacement_without_messages_is_pred_displacement():
     assert ef["relay-displacement"] < 0.025 < ef["pred-displacement"], ef
 
 
-def test_relay_gives_the_same_values_on_numpy():
+@pytest.mark.parametrize("trust", ["link", "sensed"])
+def test_relay_gives_the_same_values_on_numpy(trust):
     """The flight runtime runs the relay on NumPy: same estimates as on torch."""
     import numpy as np
 
@@ -272,8 +274,10 @@ def test_relay_gives_the_same_values_on_numpy():
     mem = mem._replace(age=torch.tensor([[0.0, 0.7, 0.2]]), known=torch.ones_like(mem.known))
     as_np = lambda t: t._replace(**{k: v.numpy() for k, v in t._asdict().items()  # noqa: E731
                                     if isinstance(v, torch.Tensor)})
-    got_t = memory.relay(mem, meas)
-    got_n = memory.relay(as_np(mem), as_np(meas))
+    if trust == "sensed":
+        meas = _spoofed(meas, [0.3, -0.2, 0.0])
+    got_t = memory.relay(mem, meas, trust=trust)
+    got_n = memory.relay(as_np(mem), as_np(meas), trust=trust)
     acc_t, acc_n = got_t.acc, got_n.acc
     for a, b in zip(got_t, got_n, strict=True):
         assert isinstance(b, np.ndarray)
@@ -300,3 +304,70 @@ def test_relay_reference_commands_the_velocity_reference_law_on_a_linked_followe
     disp = run_episodes(scen, DisplacementController(scen), "d", 4, 0).summary()
     assert ref["formation_error"] < 0.5 * disp["formation_error"]
     assert ref["collision_rate"] == 0.0
+
+
+def _spoofed(meas, bias):
+    """``meas`` with every linked follower's link forged: the leader appears ``bias`` away
+    (``leader_rel`` minus the bias, as the simulator's spoofer does); the flag stays up."""
+    b = torch.tensor(bias) * meas.link_up[..., None].to(meas.leader_rel.dtype)
+    return meas._replace(leader_rel=meas.leader_rel - b)
+
+
+def test_sensed_chain_passes_the_range_sensed_leader_hop_by_hop():
+    """Known answer on the line: F1 senses the leader (hop 0), F2 and F3 get the exact
+    ``p_i - p_1`` through one and two hops; a cut message at F2 stops the chain there."""
+    from resform.simulation.memory import sensed_chain
+
+    meas, truth = _chain([True, True, True])
+    rel, vel, hop, has = sensed_chain(meas)
+    assert has.all()
+    torch.testing.assert_close(rel, truth)
+    torch.testing.assert_close(vel, torch.tensor([[0.5, 0.0, 0.0]]).expand(1, 3, 3))
+    assert hop.tolist() == [[0.0, 1.0, 2.0]]
+    assert sensed_chain(meas, hops=1)[3].tolist() == [[True, True, False]]
+    cut, _ = _chain([True, True, True], messages_ok=[True, False, True])
+    assert sensed_chain(cut)[3].tolist() == [[True, False, False]]
+
+
+def test_relay_trusting_the_sensed_leader_ignores_a_forged_link():
+    """A spoofer biases every follower's link by 0.5 m. Trusting the link, the relay keeps
+    the forged samples; trusting the sensed leader, every follower the chain reaches has
+    the truth, with its link's acceleration and turn rate. Without a spoofer the two trusts
+    give the same memory."""
+    from resform.simulation import memory
+
+    meas, truth = _chain([True, True, True])
+    forged = _spoofed(meas, [0.5, 0.0, 0.0])
+    mem = memory.update(None, forged, 0.02)
+    by_link = memory.relay(mem, forged)
+    by_sense = memory.relay(mem, forged, trust="sensed")
+    torch.testing.assert_close(by_link.rel, truth - torch.tensor([0.5, 0.0, 0.0]))
+    torch.testing.assert_close(by_sense.rel, truth)
+    torch.testing.assert_close(by_sense.acc, forged.leader_acc)
+    torch.testing.assert_close(by_sense.omega, mem.omega)
+    honest = memory.update(None, meas, 0.02)
+    for a, b in zip(memory.relay(honest, meas), memory.relay(honest, meas, trust="sensed"),
+                    strict=True):
+        torch.testing.assert_close(a, b)
+    # no chain (the leader out of everyone's range): the forged link is all there is
+    blind = forged._replace(nbr_mask=forged.nbr_mask & (forged.nbr_index != 0))
+    torch.testing.assert_close(memory.relay(mem, blind, trust="sensed").rel, by_link.rel)
+    with pytest.raises(ValueError, match="trust"):
+        memory.relay(mem, meas, trust="radio")
+
+
+def test_relay_sensed_is_relay_reference_without_a_spoofer_and_holds_a_spoofed_grid():
+    """Closed loop on two validation scenarios (the data designs may be read on): on a
+    jammed one it flies exactly as ``relay-reference`` and never suspects anyone; on the
+    spoofed grid (``val-05``, the spoofer over the whole formation from the spawn, which
+    no guard can see) it holds the true slots, where ``relay-reference`` flies the forged
+    ones, and it flags the spoofed followers whose link the sensed chain contradicts."""
+    jam, spoof = load_scenario("val-00"), load_scenario("val-05")
+    a = run_episodes(jam, CLASSICAL["relay-sensed"](jam), "s", 2, seed=3).summary()
+    b = run_episodes(jam, CLASSICAL["relay-reference"](jam), "r", 2, seed=3).summary()
+    assert a["formation_error"] == pytest.approx(b["formation_error"], abs=1e-6)
+    s = run_episodes(spoof, CLASSICAL["relay-sensed"](spoof), "s", 2, seed=3).summary()
+    r = run_episodes(spoof, CLASSICAL["relay-reference"](spoof), "r", 2, seed=3).summary()
+    assert s["formation_error"] < 0.1 < 0.3 < r["formation_error"], (s, r)
+    det = s["spoof_detection"]
+    assert det["detection_rate"] > 0.2 and det["false_alarm_rate"] == 0.0, det

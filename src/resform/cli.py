@@ -251,7 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("eval", help="evaluate one controller on one mission or scenario file")
     e.add_argument("--controller", required=True,
                    help="distance | displacement | angle | nbr-displacement | "
-                   "pred-displacement | relay-displacement | relay-reference | "
+                   "pred-displacement | relay-displacement | relay-reference | relay-sensed | "
                    "est-displacement | ppo | sac | gat | gat-dr | gat-relay")
     g = e.add_mutually_exclusive_group(required=True)
     g.add_argument("--mission", choices=BUILTIN_MISSIONS, help="a built-in mission")

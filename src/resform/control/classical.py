@@ -241,6 +241,43 @@ class RelayReferenceController(RelayDisplacementController):
         super().__init__(scenario, kp0 if kp is None else kp, kv0 if kv is None else kv)
 
 
+class RelaySensedController(RelayReferenceController):
+    """``relay-reference`` whose relay trusts the range-sensed leader over the link (ours,
+    issue 14's spoofing item): :func:`resform.simulation.memory.relay` with ``trust =
+    "sensed"``. A spoofer forges the link's radio data, not the geometry a follower senses,
+    so a follower that senses the leader takes its relative position and velocity from the
+    sensing, and passes them on over the messages; a linked follower flies on a chain from
+    a range-sensed leader when one reaches it this step, else on its link. Without spoofing
+    the chain and the link agree, so it is ``relay-reference``; under spoofing it flies the
+    truth wherever a chain of sensed followers reaches the leader (a follower with none
+    flies its forged link, as ``relay-reference`` does).
+
+    ``suspected`` ``[B, F]`` (the detection metrics): the linked followers whose link
+    differs from the estimate they fly on by more than ``spoofing.SPOOF_THRESHOLD``.
+    """
+
+    name = "relay-sensed"
+
+    def __init__(self, scenario: Scenario, kp: float | None = None,
+                 kv: float | None = None) -> None:
+        super().__init__(scenario, kp, kv)
+        from resform.control.spoofing import SPOOF_THRESHOLD  # spoofing imports this module
+
+        self.threshold = SPOOF_THRESHOLD
+        self.suspected: torch.Tensor | None = None
+
+    def reset(self) -> None:
+        super().reset()
+        self.suspected = None
+
+    def acceleration(self, meas: Measurements) -> torch.Tensor:
+        acc = self.law.acceleration(meas)
+        mem = self.law.memory
+        gap = torch.linalg.vector_norm(mem.rel - meas.leader_rel, dim=-1)
+        self.suspected = meas.link_up & (gap > self.threshold)
+        return acc
+
+
 CLASSICAL = {
     "displacement": DisplacementController,
     "distance": DistanceController,
@@ -249,4 +286,5 @@ CLASSICAL = {
     "pred-displacement": PredictiveDisplacementController,
     "relay-displacement": RelayDisplacementController,
     "relay-reference": RelayReferenceController,
+    "relay-sensed": RelaySensedController,
 }

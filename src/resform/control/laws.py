@@ -14,8 +14,9 @@ v_1 + tau a_1 - e_i / (4 tau)``, which no longer depends on the follower's own v
 
 :class:`MemoryLaw` is one of :data:`LAWS` with its per-follower memory: ``displacement``
 (no memory, the blanked link data while jammed), ``pred-displacement`` (dead-reckoned
-memory), ``relay-displacement`` (memory plus estimates relayed by neighbours) and
-``relay-reference`` (the relay with critically damped gains).
+memory), ``relay-displacement`` (memory plus estimates relayed by neighbours),
+``relay-reference`` (the relay with critically damped gains) and ``relay-sensed``
+(``relay-reference`` whose relay trusts a range-sensed leader over the link: spoofing).
 
 Shapes: B environments (1 in flight), F followers; every array ``[B, F, 3]``.
 """
@@ -52,26 +53,33 @@ def displacement_acceleration(meas: Measurements, kp: float, kv: float) -> Array
 
 
 def acceleration_on_memory(meas: Measurements, mem: memory.LeaderMemory, kp: float,
-                           kv: float, leader_acc: Array | None = None) -> Array:
+                           kv: float, leader_acc: Array | None = None,
+                           linked_on_link: bool = True) -> Array:
     """The law on the remembered leader data where jammed with a memory (acceleration
     ``leader_acc``, by default the remembered turn's centripetal one); on what the link
     gives where linked, or jammed before any sample (the blanked data, whose pull towards
-    the offset flies a follower out of a jammer's range, where it gets a sample)."""
+    the offset flies a follower out of a jammer's range, where it gets a sample).
+    ``linked_on_link = False``: linked followers fly on the memory too (after
+    :func:`memory.relay` with ``trust = "sensed"`` it holds the trusted estimate, which
+    equals the link sample unless a range-sensed leader contradicts it)."""
     xp = array_namespace(meas.ego_vel)
     acc = memory.centripetal(mem) if leader_acc is None else leader_acc
     law = acc - kv * (meas.ego_vel - mem.vel) - kp * (mem.rel - meas.offsets)
-    use_link = (meas.link_up | ~mem.known)[..., None]
+    use_link = ~mem.known if not linked_on_link else meas.link_up | ~mem.known
+    use_link = use_link[..., None]
     return xp.where(use_link, displacement_acceleration(meas, kp, kv), law)
 
 
 @dataclass(frozen=True)
 class LawSpec:
     """One learning-free law: its memory (``None``, ``"own"`` or ``"relay"``, as
-    :data:`resform.simulation.memory.MEMORY_SOURCES`) and whether its gains are the
-    critically damped ones (else the paper's)."""
+    :data:`resform.simulation.memory.MEMORY_SOURCES`), whether its gains are the
+    critically damped ones (else the paper's), and what its relay trusts first
+    (:data:`resform.simulation.memory.TRUSTS`)."""
 
     memory: str | None
     critical: bool = False
+    trust: str = "link"
 
 
 #: The laws :class:`MemoryLaw` runs (``resform fly`` with ``policy.source`` one of them).
@@ -80,6 +88,7 @@ LAWS: dict[str, LawSpec] = {
     "pred-displacement": LawSpec("own"),
     "relay-displacement": LawSpec("relay"),
     "relay-reference": LawSpec("relay", critical=True),
+    "relay-sensed": LawSpec("relay", critical=True, trust="sensed"),
 }
 
 
@@ -115,10 +124,11 @@ class MemoryLaw:
         mem = memory.update(self.memory, meas, self.dt)
         acc = None
         if self.spec.memory == "relay":
-            mem = memory.relay(mem, meas)
+            mem = memory.relay(mem, meas, trust=self.spec.trust)
             acc = mem.acc
         self.memory = mem
-        return acceleration_on_memory(meas, mem, self.kp, self.kv, acc)
+        return acceleration_on_memory(meas, mem, self.kp, self.kv, acc,
+                                      linked_on_link=self.spec.trust == "link")
 
     def velocity_command(self, meas: Measurements) -> Array:
         """``v_i + tau a_i`` ``[B, F, 3]`` (m/s, not limited)."""

@@ -235,12 +235,21 @@ VARIANTS["gat-relay-law-jam-own-dr"] = {**VARIANTS["gat-relay-law-jam-dr"],
 # gat-relay-law-jam-own-dr in that only.
 VARIANTS["gat-relay-law-jam-own-noise-dr"] = {**VARIANTS["gat-relay-law-jam-own-dr"],
                                               "residual_noise": True}
+# under spoofing the link flag stays up, so the jammed-only correction never acts and the
+# law flies the forged link (val-05 0.392, val-10 0.164: a third of the validation mean).
+# relay-sensed (the relay trusting a range-sensed leader over the link) cut those to 0.023
+# and 0.014 on validation and changed nothing else; relay-sensed-law feeds the learner
+# that relay's estimate (memory columns and o1's link fields). It differs from
+# gat-relay-law-jam-own-noise-dr in that only.
+VARIANTS["gat-relay-sensed-jam-own-noise-dr"] = {**VARIANTS["gat-relay-law-jam-own-noise-dr"],
+                                                 "memory_source": "relay-sensed-law"}
 #: The displacement law on a link estimator fitted by regression, one per encoder.
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",
                                       "est-flatten": "flatten"}
 #: Learning-free rows (one evaluation, no training seeds).
 CLASSICAL_VARIANTS: tuple[str, ...] = ("nbr-displacement", "pred-displacement",
-                                        "relay-displacement", "relay-reference")
+                                        "relay-displacement", "relay-reference",
+                                        "relay-sensed")
 ALL_VARIANTS = (*VARIANTS, *ESTIMATOR_VARIANTS, *CLASSICAL_VARIANTS)
 
 #: The rollout layout of every variant: the trainers' defaults (PPO: the paper's

@@ -129,14 +129,16 @@ class PPOConfig(_Config):
                       "dead-reckoning of the last leader-link sample and its age (7 columns, "
                       "resform.simulation.memory), so a follower jammed with no neighbour "
                       "still has an estimate of the leader")
-    memory_source: Literal["own", "relay", "relay-law"] = _f(
+    memory_source: Literal["own", "relay", "relay-law", "relay-sensed-law"] = _f(
         "own", "what the leader memory holds (with memory = true): own (the follower's last "
         "link sample, dead-reckoned) | relay (ours, issue 14's multi-hop): the freshest of "
         "that and the estimates its sensed neighbours send over the inter-follower messages, "
         "3 hops per step (resform.simulation.memory.relay, as relay-displacement) | "
         "relay-law: relay, with the columns exactly what relay-reference's law flies on "
         "(the relayed leader acceleration with its tangential part; a follower with no "
-        "sample yet, the blanked link's slot error -p*_1i)")
+        "sample yet, the blanked link's slot error -p*_1i) | relay-sensed-law: relay-law "
+        "with the relay trusting a range-sensed leader over the link, and o1's link fields "
+        "that trusted estimate (as relay-sensed: a spoofed link reaches no input)")
     memory_fuse: Literal["trunk", "gate"] = _f(
         "trunk", "how the leader memory enters the actor (with memory = true): trunk (the "
         "trunk and the link readout both see its 7 columns) | gate (needs fuse = estimate; "

@@ -48,8 +48,14 @@ MIN_TURN_SPEED = 0.1
 #: Where a learned policy's memory columns come from (``PPOConfig.memory_source``):
 #: ``own`` (:func:`update`), ``relay`` (then :func:`relay`), and ``relay-law``: the relay,
 #: with the columns exactly what ``relay-reference``'s law flies on (:func:`columns`,
-#: :func:`acceleration`).
-MEMORY_SOURCES = ("own", "relay", "relay-law")
+#: :func:`acceleration`); ``relay-sensed-law``: as ``relay-law``, with the relay trusting
+#: the range-sensed leader over the link (``trust = "sensed"``) and o1's link fields
+#: replaced by that trusted estimate (:func:`with_memory`), as ``relay-sensed`` flies on.
+MEMORY_SOURCES = ("own", "relay", "relay-law", "relay-sensed-law")
+#: The sources whose columns are the relay law's exact inputs (:func:`columns`).
+LAW_SOURCES = ("relay-law", "relay-sensed-law")
+#: What :func:`relay` trusts first: the leader link, or the leader sensed by range.
+TRUSTS = ("link", "sensed")
 
 
 class LeaderMemory(NamedTuple):
@@ -153,7 +159,7 @@ def columns(mem: LeaderMemory, offsets: Array, source: str = "own") -> Array:
     xp = array_namespace(mem.rel)
     k3 = xp.astype(mem.known[..., None], mem.rel.dtype)
     age = xp.where(mem.known, mem.age / (mem.age + AGE_SCALE), xp.ones_like(mem.age))
-    err = mem.rel * k3 - offsets if source == "relay-law" else (mem.rel - offsets) * k3
+    err = mem.rel * k3 - offsets if source in LAW_SOURCES else (mem.rel - offsets) * k3
     return xp.concat([err, mem.vel * k3, age[..., None]], axis=-1)
 
 
@@ -165,7 +171,7 @@ def acceleration(mem: LeaderMemory, meas: Measurements, source: str = "own") -> 
     tangential part), as ``relay-reference`` flies on. It is the displacement law's
     feed-forward term, which o1 does not carry."""
     _check_source(source)
-    if source == "relay-law":
+    if source in LAW_SOURCES:
         return mem.acc
     xp = array_namespace(mem.rel)
     return xp.where(meas.link_up[..., None], meas.leader_acc, centripetal(mem))
@@ -185,9 +191,16 @@ def observe(mem: LeaderMemory | None, meas: Measurements, self_obs: Array, dt: f
 def with_memory(self_obs: Array, mem: LeaderMemory, offsets: Array,
                 leader_acc: Array | None = None, source: str = "own") -> Array:
     """o1 ``[B, F, 10]`` with the memory columns appended: ``[B, F, 17]``, and after them
-    ``leader_acc`` ``[B, F, 3]`` when given (:func:`acceleration`): ``[B, F, 20]``."""
+    ``leader_acc`` ``[B, F, 3]`` when given (:func:`acceleration`): ``[B, F, 20]``.
+    ``source = "relay-sensed-law"``: a linked follower's link fields (o1[3:9]) are the
+    trusted estimate's (the memory's first six columns; equal to the link's unless a
+    range-sensed leader says otherwise), so a spoofed link reaches no input."""
     xp = array_namespace(self_obs)
-    parts = [self_obs, columns(mem, offsets, source)]
+    cols = columns(mem, offsets, source)
+    if source == "relay-sensed-law":
+        link = self_obs[..., 9:10]  # the link flag: 1 linked, 0 jammed (fields zero)
+        self_obs = xp.concat([self_obs[..., 0:3], cols[..., 0:6] * link, link], axis=-1)
+    parts = [self_obs, cols]
     if leader_acc is not None:
         parts.append(xp.astype(leader_acc, self_obs.dtype))
     return xp.concat(parts, axis=-1)
@@ -213,7 +226,8 @@ def _at_followers(x: Array, idx: Array) -> Array:
     return xp.reshape(got, (*idx.shape, *x.shape[2:]))
 
 
-def relay(mem: LeaderMemory, meas: Measurements, hops: int = RELAY_HOPS) -> LeaderMemory:
+def relay(mem: LeaderMemory, meas: Measurements, hops: int = RELAY_HOPS,
+          trust: str = "link") -> LeaderMemory:
     """Leader estimates passed between followers over their messages (multi-hop).
 
     Every follower j sends what it knows of the leader (``r_j = p_j - p_1``, ``v_1``, its
@@ -228,14 +242,31 @@ def relay(mem: LeaderMemory, meas: Measurements, hops: int = RELAY_HOPS) -> Lead
     else the remembered turn's centripetal one (:func:`centripetal`). Array API: the
     simulator's controllers and trainer run it on torch, the flight runtime on NumPy.
 
+    ``trust = "sensed"`` (ours, against spoofing): the leader sensed by range is geometry,
+    the link is radio that a spoofer can forge. After the relay above, every follower that
+    a chain of sensed followers connects to the leader this step (:func:`sensed_chain`)
+    takes the chain's relative position and velocity, linked or not; its acceleration,
+    turn rate and the rest stay the relay's. Without spoofing the chain and the link agree
+    (the same sensed positions telescope along it), so only a forged link changes what a
+    follower flies on.
+
     Shapes: ``mem`` fields ``[B, F, 3]`` / ``[B, F]``; returns the relayed memory, its
     ``acc`` the leader acceleration to fly on ``[B, F, 3]``.
     """
+    if trust not in TRUSTS:
+        raise ValueError(f"relay trust must be one of {TRUSTS}, not {trust!r}")
+    if trust == "sensed":
+        mem = relay(mem, meas, hops)
+        xp = array_namespace(mem.rel)
+        rel, vel, hop, has = sensed_chain(meas, hops)
+        h3 = has[..., None]
+        return mem._replace(rel=xp.where(h3, rel, mem.rel), vel=xp.where(h3, vel, mem.vel),
+                            age=xp.where(has, xp.minimum(mem.age, hop * HOP_AGE), mem.age),
+                            known=mem.known | has)
     xp = array_namespace(mem.rel)
     B, F, M = meas.nbr_mask.shape
     if not bool(xp.any(~meas.link_up)):  # everyone linked: nothing to relay (flight's fast path)
         return mem
-    ok = meas.messages_ok if meas.messages_ok is not None else xp.ones_like(meas.link_up)
     lead = meas.nbr_mask & (meas.nbr_index == 0)  # [B, F, M]
     l3 = xp.astype(lead[..., None], mem.rel.dtype)
     senses = xp.any(lead, axis=-1) & ~meas.link_up
@@ -245,8 +276,7 @@ def relay(mem: LeaderMemory, meas: Measurements, hops: int = RELAY_HOPS) -> Lead
                        age=xp.where(senses, xp.zeros_like(mem.age), mem.age),
                        known=mem.known | senses)
     acc = xp.where(meas.link_up[..., None], meas.leader_acc, centripetal(mem))
-    j = xp.clip(meas.nbr_index - 1, min=0)  # the neighbour's follower index
-    talk = meas.nbr_mask & (meas.nbr_index > 0) & ok[..., None] & _at_followers(ok, j)
+    talk, j = _talk(meas)
     inf = xp.full_like(mem.age, math.inf)
     for _ in range(hops):
         age_j = xp.where(talk & _at_followers(mem.known, j), _at_followers(mem.age, j) + HOP_AGE,
@@ -269,10 +299,62 @@ def relay(mem: LeaderMemory, meas: Measurements, hops: int = RELAY_HOPS) -> Lead
     return mem._replace(acc=acc)
 
 
+def _talk(meas: Measurements) -> tuple[Array, Array]:
+    """The neighbour slots whose messages get through both ways ``[B, F, M]`` bool, and
+    each slot's follower index ``[B, F, M]`` (clipped to 0 for the leader and empty slots)."""
+    xp = array_namespace(meas.ego_vel)
+    ok = meas.messages_ok if meas.messages_ok is not None else xp.ones_like(meas.link_up)
+    j = xp.clip(meas.nbr_index - 1, min=0)
+    return meas.nbr_mask & (meas.nbr_index > 0) & ok[..., None] & _at_followers(ok, j), j
+
+
+def sensed_chain(meas: Measurements, hops: int = RELAY_HOPS
+                 ) -> tuple[Array, Array, Array, Array]:
+    """The leader as sensed by range, passed on over the messages: no link data in it.
+
+    A follower that senses the leader has ``r_i = p_i - p_1`` and ``v_1`` from its sensing
+    (hop 0); one that senses a follower j with a chain takes ``r_j - (p_j - p_i)`` and j's
+    ``v_1`` (the fewest hops wins), up to ``hops`` hops, where both their messages get
+    through (``meas.messages_ok``).
+
+    Returns ``rel`` ``[B, F, 3]``, ``vel`` ``[B, F, 3]``, the hop count ``[B, F]`` and
+    whether a follower has a chain ``[B, F]`` bool (``rel``/``vel`` zero where not).
+    """
+    xp = array_namespace(meas.ego_vel)
+    B, F, M = meas.nbr_mask.shape
+    lead = meas.nbr_mask & (meas.nbr_index == 0)  # [B, F, M]
+    l3 = xp.astype(lead[..., None], meas.ego_vel.dtype)
+    rel = -xp.sum(l3 * meas.nbr_rel, axis=2)
+    vel = xp.sum(l3 * meas.nbr_vel, axis=2)
+    has = xp.any(lead, axis=-1)
+    hop = xp.zeros(has.shape, dtype=meas.ego_vel.dtype, device=device(meas.ego_vel))
+    talk, j = _talk(meas)
+    inf = xp.full_like(hop, math.inf)
+    for _ in range(hops):
+        cand = xp.where(talk & _at_followers(has, j), _at_followers(hop, j) + 1.0,
+                        inf[..., None])
+        best = xp.argmin(cand, axis=-1)[..., None]  # [B, F, 1]
+        take = ~has & (xp.take_along_axis(cand, best, axis=-1)[..., 0] < inf)
+        if not bool(xp.any(take)):
+            break
+        src = xp.take_along_axis(j, best, axis=-1)[..., 0]  # [B, F]
+        slot = xp.broadcast_to(best[..., None], (B, F, 1, 3))
+        rel_ij = xp.take_along_axis(meas.nbr_rel, slot, axis=2)[:, :, 0, :]
+        t3 = take[..., None]
+        rel = xp.where(t3, _at_followers(rel, src) - rel_ij, rel)
+        vel = xp.where(t3, _at_followers(vel, src), vel)
+        hop = xp.where(take, _at_followers(hop, src) + 1.0, hop)
+        has = has | take
+    return rel, vel, hop, has
+
+
 def remember(mem: LeaderMemory | None, meas: Measurements, dt: float,
              source: str = "own") -> LeaderMemory:
     """One step of a learned policy's memory: :func:`update`, then with ``source =
-    "relay"`` or ``"relay-law"`` the neighbours' relayed estimates (:func:`relay`)."""
+    "relay"`` or ``"relay-law"`` the neighbours' relayed estimates (:func:`relay`), with
+    ``"relay-sensed-law"`` relayed trusting the range-sensed leader over the link."""
     _check_source(source)
     mem = update(mem, meas, dt)
-    return mem if source == "own" else relay(mem, meas)
+    if source == "own":
+        return mem
+    return relay(mem, meas, trust="sensed" if source == "relay-sensed-law" else "link")
