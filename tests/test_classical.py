@@ -371,3 +371,23 @@ def test_relay_sensed_is_relay_reference_without_a_spoofer_and_holds_a_spoofed_g
     assert s["formation_error"] < 0.1 < 0.3 < r["formation_error"], (s, r)
     det = s["spoof_detection"]
     assert det["detection_rate"] > 0.2 and det["false_alarm_rate"] == 0.0, det
+
+
+def test_relay_sensed_law_source_hides_a_forged_link_from_the_policy():
+    """``memory_source = "relay-sensed-law"``: where the sensed chain reaches, the policy's
+    o1 (link fields and memory columns alike) under a forged link is o1 without the
+    forgery; ``relay-law`` passes the forgery on."""
+    from resform.simulation import memory
+    from resform.simulation.observation import policy_observation
+
+    meas, _ = _chain([True, True, False])
+    forged = _spoofed(meas, [0.4, 0.2, 0.0])
+
+    def o1(m, source):
+        mem, obs = memory.observe(None, m, policy_observation(m).self_obs, 0.02, source, True)
+        return obs
+
+    clean = o1(meas, "relay-law")
+    torch.testing.assert_close(o1(forged, "relay-sensed-law"), clean)
+    assert (o1(forged, "relay-law") - clean).abs().max() > 0.1
+    torch.testing.assert_close(o1(meas, "relay-sensed-law"), clean)

@@ -338,17 +338,20 @@ def _law_flight_config(law: str, control_hz: float = 50.0, law_tau: float = 0.1)
                      control=replace(cfg.control, control_hz=control_hz, law_tau=law_tau))
 
 
-def test_flight_flies_relay_reference_with_the_simulators_law() -> None:
+@pytest.mark.parametrize("law", ["relay-reference", "relay-sensed"])
+def test_flight_flies_relay_reference_with_the_simulators_law(law: str) -> None:
     """``policy.source = "relay-reference"`` flies the learning-free law on the tick's
     measurements: known answers (linked, ``v_cmd = v_1 - e / (4 tau)``; jammed, the
     dead-reckoned error of a follower drifting off its slot), and tick for tick the same
-    commands as the simulator's ``RelayReferenceController`` on the same measurements."""
-    from resform.control.classical import RelayReferenceController
+    commands as the simulator's ``RelayReferenceController`` on the same measurements.
+    ``relay-sensed`` (no spoofer in flight: its sensed chain agrees with the link) gives
+    the same known answers, and the simulator's ``relay-sensed`` the same commands."""
+    from resform.control.classical import CLASSICAL
     from resform.deployment.policy import LawPolicy, load_flight_policy
     from resform.simulation.observation import Measurements
     from resform.simulation.scenario import load_scenario
 
-    cfg = _law_flight_config("relay-reference")
+    cfg = _law_flight_config(law)
     pol = load_flight_policy(cfg)
     assert isinstance(pol, LawPolicy)
     assert (pol.law.kp, pol.law.kv, pol.law.dt) == pytest.approx((25.0, 10.0, 0.02))
@@ -382,7 +385,7 @@ def test_flight_flies_relay_reference_with_the_simulators_law() -> None:
     # of drift behind the truth
     np.testing.assert_allclose(out.cmd[1], v1 - (e2 - 0.5 * dt * drift) / 0.4, atol=1e-5)
     # the simulator's controller, fed the same measurements in order, commands the same
-    sim = RelayReferenceController(load_scenario("circle"))
+    sim = CLASSICAL[law](load_scenario("circle"))
     assert (sim.kp, sim.kv, sim.dt, sim.tau) == pytest.approx((25.0, 10.0, 0.02, 0.1))
     pol.law.reset()  # replay the flight's measurements through both, from empty memories
     got, want = [], []
