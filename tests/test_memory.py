@@ -245,7 +245,12 @@ def _cfg(scenario: str, steps: int, **extra):
                                     "residual": 0.02, "residual_law": "reference",
                                     "residual_source": "memory", "law_refresh": True,
                                     "correction": "jammed", "law_per_scenario": True,
-                                    "residual_noise": True}])
+                                    "residual_noise": True},
+                                   {"fuse": "estimate", "aux_coef": 1.0, "memory_fuse": "gate",
+                                    "memory_source": "relay-sensed-law", "leader_acc": True,
+                                    "residual": 0.02, "residual_law": "reference",
+                                    "residual_source": "memory", "law_refresh": True,
+                                    "correction": "jammed"}])
 def test_exact_resume_with_memory(tiny, tmp_path, extra):
     """The memory is part of the rollout state: a run stopped and resumed equals the
     uninterrupted one to the bit (episodes end inside the run: 20 steps, staggered)."""

@@ -323,6 +323,25 @@ def test_relay_law_with_no_correction_is_relay_reference_at_every_step(name):
     assert gaps["relay"] > 1e-2, gaps
 
 
+def test_relay_sensed_law_with_no_correction_is_relay_sensed_under_a_spoofer():
+    """Known answer (``memory_source = "relay-sensed-law"``): on the spoofed grid (val-05,
+    the spoofer over every follower from the spawn) the zeroed residual actor commands
+    exactly what ``relay-sensed`` commands, step by step; on ``relay-law`` it flies the
+    forged link and does not."""
+    from resform.control.classical import CLASSICAL
+    from resform.learning.policies import PolicyController
+
+    scen = load_scenario("val-05")
+    gaps = {}
+    for source in ("relay-sensed-law", "relay-law"):
+        actor = _relay_reference_actor(scen, residual_source="memory")
+        ctl = PolicyController(actor, "law", decision_period=5, dt=scen.dt,
+                               memory_source=source, law_refresh=True)
+        gaps[source] = _stepwise_gap(scen, ctl, CLASSICAL["relay-sensed"](scen), 150)
+    assert gaps["relay-sensed-law"] < 1e-5, gaps
+    assert gaps["relay-law"] > 1e-2, gaps
+
+
 def test_a_correction_gated_to_jammed_followers_leaves_linked_ones_the_law():
     """``correction = "jammed"``: with a large learned correction, a linked row commands the
     law alone and a jammed row the law plus the correction (by at most ``residual``); it
