@@ -343,8 +343,13 @@ def test_relay_trusting_the_sensed_leader_ignores_a_forged_link():
     by_sense = memory.relay(mem, forged, trust="sensed")
     torch.testing.assert_close(by_link.rel, truth - torch.tensor([0.5, 0.0, 0.0]))
     torch.testing.assert_close(by_sense.rel, truth)
-    torch.testing.assert_close(by_sense.acc, forged.leader_acc)
-    torch.testing.assert_close(by_sense.omega, mem.omega)
+    # the acceleration is the link's, forged or not (range sensing measures none)
+    fake_acc = forged._replace(leader_acc=forged.leader_acc + 1.0)
+    mem_acc = memory.update(None, fake_acc, 0.02)
+    got = memory.relay(mem_acc, fake_acc, trust="sensed")
+    torch.testing.assert_close(got.acc, fake_acc.leader_acc)
+    torch.testing.assert_close(got.omega, mem_acc.omega)
+    torch.testing.assert_close(got.rel, truth)
     honest = memory.update(None, meas, 0.02)
     for a, b in zip(memory.relay(honest, meas), memory.relay(honest, meas, trust="sensed"),
                     strict=True):
@@ -366,6 +371,7 @@ def test_relay_sensed_is_relay_reference_without_a_spoofer_and_holds_a_spoofed_g
     a = run_episodes(jam, CLASSICAL["relay-sensed"](jam), "s", 2, seed=3).summary()
     b = run_episodes(jam, CLASSICAL["relay-reference"](jam), "r", 2, seed=3).summary()
     assert a["formation_error"] == pytest.approx(b["formation_error"], abs=1e-6)
+    assert a["spoof_detection"]["false_alarm_rate"] == 0.0
     s = run_episodes(spoof, CLASSICAL["relay-sensed"](spoof), "s", 2, seed=3).summary()
     r = run_episodes(spoof, CLASSICAL["relay-reference"](spoof), "r", 2, seed=3).summary()
     assert s["formation_error"] < 0.1 < 0.3 < r["formation_error"], (s, r)
@@ -391,3 +397,22 @@ def test_relay_sensed_law_source_hides_a_forged_link_from_the_policy():
     torch.testing.assert_close(o1(forged, "relay-sensed-law"), clean)
     assert (o1(forged, "relay-law") - clean).abs().max() > 0.1
     torch.testing.assert_close(o1(meas, "relay-sensed-law"), clean)
+
+
+def test_relay_sensed_is_relay_reference_with_noise_and_delay():
+    """Without a spoofer the sensed chain telescopes the same sensed (noisy, delayed)
+    positions as the link, so where chains exist (val-00's leader sits among its
+    followers) ``relay-sensed`` flies as ``relay-reference`` with sensing noise and a
+    sensing delay, and raises no false alarm."""
+    from resform.simulation.memory import sensed_chain
+    from resform.simulation.scenario import _to_dict, validate_scenario_dict
+
+    raw = _to_dict(load_scenario("val-00"))
+    raw["sensing"] = {"position_noise": 0.05, "velocity_noise": 0.1, "delay": 3}
+    scen = validate_scenario_dict(raw, name="val-00-noisy")
+    out = Simulator(scen, seed=0).reset(2)
+    assert bool(sensed_chain(out.meas)[3].any())  # chains exist in this geometry
+    a = run_episodes(scen, CLASSICAL["relay-sensed"](scen), "s", 2, seed=3).summary()
+    b = run_episodes(scen, CLASSICAL["relay-reference"](scen), "r", 2, seed=3).summary()
+    assert a["formation_error"] == pytest.approx(b["formation_error"], abs=1e-5)
+    assert a["spoof_detection"]["false_alarm_rate"] == 0.0

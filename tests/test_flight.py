@@ -344,8 +344,9 @@ def test_flight_flies_relay_reference_with_the_simulators_law(law: str) -> None:
     measurements: known answers (linked, ``v_cmd = v_1 - e / (4 tau)``; jammed, the
     dead-reckoned error of a follower drifting off its slot), and tick for tick the same
     commands as the simulator's ``RelayReferenceController`` on the same measurements.
-    ``relay-sensed`` (no spoofer in flight: its sensed chain agrees with the link) gives
-    the same known answers, and the simulator's ``relay-sensed`` the same commands."""
+    ``relay-sensed`` gives the same known answers (in this geometry no follower senses
+    the leader, so it has no chain: see the next test for one with chains), and the
+    simulator's ``relay-sensed`` the same commands."""
     from resform.control.classical import CLASSICAL
     from resform.deployment.policy import LawPolicy, load_flight_policy
     from resform.simulation.observation import Measurements
@@ -395,6 +396,52 @@ def test_flight_flies_relay_reference_with_the_simulators_law(law: str) -> None:
                             for x in m))
         want.append((tm.ego_vel + sim.tau * sim.acceleration(tm))[0].numpy())
     assert len(seen) == 11
+    np.testing.assert_allclose(np.stack(got), np.stack(want), atol=1e-5)
+
+
+def test_flight_flies_relay_sensed_on_chains_as_relay_reference() -> None:
+    """``policy.source = "relay-sensed"`` with chains (neighbour range 1.2 m: f1-f3 sense
+    the leader): no spoofer in flight, so tick for tick it commands what
+    ``relay-reference`` commands, f2 jammed and drifting included, and what the
+    simulator's ``relay-sensed`` commands on the same measurements."""
+    from resform.control.classical import CLASSICAL
+    from resform.deployment.policy import load_flight_policy
+    from resform.simulation.memory import sensed_chain
+    from resform.simulation.observation import Measurements
+    from resform.simulation.scenario import load_scenario
+
+    n, dt = 5, 0.02
+    cmds, seen = {}, []
+    for law in ("relay-sensed", "relay-reference"):
+        cfg = _law_flight_config(law).with_(comm_range=1.2)
+        pol = load_flight_policy(cfg)
+        ctl = FormationController(cfg, pol)
+        if law == "relay-sensed":
+            inner = pol.law.velocity_command
+            pol.law.velocity_command = lambda m, inner=inner: (seen.append(m), inner(m))[1]
+        v1 = np.array([0.0, 0.3, 0.0])
+        pos = LEADER_START + np.array(cfg.offsets_all) + [0.0, 0.0, 1.0]
+        pos[2, 0] += 0.1
+        vel = np.tile(v1, (n, 1))
+        vel[1] += [0.05, 0.0, 0.0]
+        z = np.zeros(3)
+        ctl.att_targets[:] = False
+        ctl.att_targets[:, 0], ctl.att_range[:] = True, 1e3  # f2 jammed
+        out = []
+        for _ in range(10):
+            pos = pos + vel * dt
+            out.append(ctl.step(pos, vel, np.ones(n, bool), pos[0], v1, z).cmd)
+        cmds[law] = np.stack(out)
+    np.testing.assert_allclose(cmds["relay-sensed"], cmds["relay-reference"], atol=1e-6)
+    assert all(bool(sensed_chain(m)[3].any()) for m in seen)
+    sim = CLASSICAL["relay-sensed"](load_scenario("circle"))
+    want = []
+    for m in seen:
+        tm = Measurements(*(torch.as_tensor(x) if isinstance(x, np.ndarray) else x
+                            for x in m))
+        want.append((tm.ego_vel + sim.tau * sim.acceleration(tm))[0].numpy())
+    sensed = load_flight_policy(_law_flight_config("relay-sensed").with_(comm_range=1.2))
+    got = [np.asarray(sensed.law.velocity_command(m))[0] for m in seen]
     np.testing.assert_allclose(np.stack(got), np.stack(want), atol=1e-5)
 
 

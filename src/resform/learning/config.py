@@ -138,7 +138,8 @@ class PPOConfig(_Config):
         "(the relayed leader acceleration with its tangential part; a follower with no "
         "sample yet, the blanked link's slot error -p*_1i) | relay-sensed-law: relay-law "
         "with the relay trusting a range-sensed leader over the link, and o1's link fields "
-        "that trusted estimate (as relay-sensed: a spoofed link reaches no input)")
+        "that trusted estimate (as relay-sensed: a spoofed link's position and velocity "
+        "reach no input; its acceleration, which range sensing does not measure, does)")
     memory_fuse: Literal["trunk", "gate"] = _f(
         "trunk", "how the leader memory enters the actor (with memory = true): trunk (the "
         "trunk and the link readout both see its 7 columns) | gate (needs fuse = estimate; "

@@ -482,7 +482,9 @@ class Actor(nn.Module):
         """The residual's law on o1's own leader data, without the network
         (``PPOConfig.law_refresh``): the link fields where linked; with ``memory``, the
         remembered (or relayed) fields where jammed (before any sample they are the blanked
-        link fields, zeros; with ``memory_source = "relay-law"`` the blanked link's -p*_1i).
+        link fields, zeros; with ``memory_source = "relay-law"`` or ``"relay-sensed-law"``
+        the blanked link's -p*_1i; with ``"relay-sensed-law"`` the link fields are the
+        trusted estimate, :func:`resform.simulation.memory.with_memory`).
 
         Shapes: self_obs ``[..., D]`` (raw, as fed to :meth:`forward`), law as there
         -> ``[..., 4]``."""

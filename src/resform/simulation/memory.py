@@ -193,8 +193,9 @@ def with_memory(self_obs: Array, mem: LeaderMemory, offsets: Array,
     """o1 ``[B, F, 10]`` with the memory columns appended: ``[B, F, 17]``, and after them
     ``leader_acc`` ``[B, F, 3]`` when given (:func:`acceleration`): ``[B, F, 20]``.
     ``source = "relay-sensed-law"``: a linked follower's link fields (o1[3:9]) are the
-    trusted estimate's (the memory's first six columns; equal to the link's unless a
-    range-sensed leader says otherwise), so a spoofed link reaches no input."""
+    trusted estimate's (the memory's first six columns; equal to the link's, to float
+    rounding, unless a range-sensed leader says otherwise), so a spoofed link's position
+    and velocity reach no input (its acceleration, which sensing does not measure, does)."""
     xp = array_namespace(self_obs)
     cols = columns(mem, offsets, source)
     if source == "relay-sensed-law":
@@ -246,9 +247,10 @@ def relay(mem: LeaderMemory, meas: Measurements, hops: int = RELAY_HOPS,
     the link is radio that a spoofer can forge. After the relay above, every follower that
     a chain of sensed followers connects to the leader this step (:func:`sensed_chain`)
     takes the chain's relative position and velocity, linked or not; its acceleration,
-    turn rate and the rest stay the relay's. Without spoofing the chain and the link agree
-    (the same sensed positions telescope along it), so only a forged link changes what a
-    follower flies on.
+    turn rate and the rest stay the relay's (a replay spoofer forges the link's
+    acceleration too, and that stays). Without spoofing the chain and the link agree to
+    float rounding (the same sensed positions telescope along it), so only a forged link
+    changes what a follower flies on.
 
     Shapes: ``mem`` fields ``[B, F, 3]`` / ``[B, F]``; returns the relayed memory, its
     ``acc`` the leader acceleration to fly on ``[B, F, 3]``.
@@ -258,11 +260,11 @@ def relay(mem: LeaderMemory, meas: Measurements, hops: int = RELAY_HOPS,
     if trust == "sensed":
         mem = relay(mem, meas, hops)
         xp = array_namespace(mem.rel)
-        rel, vel, hop, has = sensed_chain(meas, hops)
+        rel, vel, _, has = sensed_chain(meas, hops)
         h3 = has[..., None]
-        return mem._replace(rel=xp.where(h3, rel, mem.rel), vel=xp.where(h3, vel, mem.vel),
-                            age=xp.where(has, xp.minimum(mem.age, hop * HOP_AGE), mem.age),
-                            known=mem.known | has)
+        # age and known need no change: the relay above found the same chains (the same
+        # messages and rounds), so where one exists the age is already its hops' HOP_AGE
+        return mem._replace(rel=xp.where(h3, rel, mem.rel), vel=xp.where(h3, vel, mem.vel))
     xp = array_namespace(mem.rel)
     B, F, M = meas.nbr_mask.shape
     if not bool(xp.any(~meas.link_up)):  # everyone linked: nothing to relay (flight's fast path)
