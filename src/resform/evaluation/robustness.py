@@ -17,8 +17,9 @@ full report and its reading. A cell's row (``robustness.json``):
 * ``linked_error`` / ``jammed_error``: the mean formation error over the follower-steps
   with the flag up / down (``None`` where there is none); a spoofed step counts as linked
   (that is what the follower believes);
-* ``detection_rate`` / ``false_alarm_rate``: a ``guard-<name>`` controller's spoofing
-  flags (:mod:`resform.evaluation.rollout`, ``spoof_detection``); absent for the others.
+* ``detection_rate`` / ``false_alarm_rate``: the spoofing flags of a ``guard-<name>``
+  controller or ``relay-sensed`` (:mod:`resform.evaluation.rollout`,
+  ``spoof_detection``); absent for the others.
 
 Cells run in worker processes (``workers``) or as Ray tasks (``ray``), each with one torch
 thread, so the numbers do not depend on how the work is spread (tested).

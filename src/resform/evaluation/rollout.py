@@ -11,7 +11,8 @@ Metric definitions (PAPER-NOTES section 6, ``docs/metrics.md``):
   averaged over episodes.
 * ``attacked_fraction``: the fraction of follower-steps whose leader link was jammed.
 * ``spoof_detection`` (only for a controller that reports suspected followers, the
-  ``guard-<name>`` of :mod:`resform.control.spoofing`): ``detection_rate``, the fraction
+  ``guard-<name>`` of :mod:`resform.control.spoofing` and ``relay-sensed``):
+  ``detection_rate``, the fraction
   of spoofed follower-steps (flag up, false leader data) it suspected, and
   ``false_alarm_rate``, the fraction of honestly linked follower-steps it suspected
   (``None`` where there is no such step); a step's flag is the one the controller acted
