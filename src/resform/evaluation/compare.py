@@ -28,9 +28,10 @@ The protocol, all of it here:
    Beside them, rows that use no reinforcement learning: ``est-<encoder>`` (the
    displacement law on a link estimator fitted by regression,
    ``resform.learning.estimator``, one fit per seed, its one recipe untuned) and the
-   learning-free ``nbr-displacement``, ``pred-displacement``, ``relay-displacement`` and
-   ``relay-reference``
-   (one row each, no seeds).
+   learning-free ``nbr-displacement``, ``pred-displacement``, ``relay-displacement``,
+   ``relay-reference`` and ``relay-sensed`` (one row each, no seeds). The later
+   ``train-dr`` variants (``gat-relay-law-*``, ``gat-relay-sensed-*``) are defined, each
+   with its reason, beside ``VARIANTS`` below.
 2. **Tuning** (``GRIDS``, chosen once before any run, one grid of four points per
    algorithm): PPO learning rate x ``std_final``, SAC learning rate x initial entropy
    coefficient. Two stages, so that the full protocol fits a night: every grid point
