@@ -340,6 +340,23 @@ def test_relay_sensed_law_with_no_correction_is_relay_sensed_under_a_spoofer():
         gaps[source] = _stepwise_gap(scen, ctl, CLASSICAL["relay-sensed"](scen), 150)
     assert gaps["relay-sensed-law"] < 1e-5, gaps
     assert gaps["relay-law"] > 1e-2, gaps
+    # the policy on relay-sensed-law raises relay-sensed's spoofing flags, step by step
+    from resform.simulation.core import Simulator
+
+    ref = CLASSICAL["relay-sensed"](scen)
+    ctl = PolicyController(_relay_reference_actor(scen, residual_source="memory"), "law",
+                           dt=scen.dt, memory_source="relay-sensed-law")
+    assert not hasattr(PolicyController(ctl.actor, "l", dt=scen.dt,
+                                        memory_source="relay-law"), "suspected")
+    sim = Simulator(scen, seed=500)
+    out, flagged = sim.reset(4), 0
+    for _ in range(60):
+        a = ref(out.meas, out.obs)
+        ctl(out.meas, out.obs)
+        assert torch.equal(ctl.suspected, ref.suspected)
+        flagged += int(ref.suspected.sum())
+        out = sim.step(out.state, a)
+    assert flagged > 0
 
 
 def test_a_correction_gated_to_jammed_followers_leaves_linked_ones_the_law():

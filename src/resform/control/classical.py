@@ -272,9 +272,7 @@ class RelaySensedController(RelayReferenceController):
 
     def acceleration(self, meas: Measurements) -> torch.Tensor:
         acc = self.law.acceleration(meas)
-        mem = self.law.memory
-        gap = torch.linalg.vector_norm(mem.rel - meas.leader_rel, dim=-1)
-        self.suspected = meas.link_up & (gap > self.threshold)
+        self.suspected = memory.contradicted(self.law.memory, meas, self.threshold)
         return acc
 
 

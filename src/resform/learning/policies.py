@@ -110,6 +110,10 @@ class PolicyController:
     held action's law part follows each call's observation
     (:meth:`~resform.learning.networks.Actor.law_on_observation`), as in training.
 
+    With ``memory_source = "relay-sensed-law"`` it reports ``suspected`` ``[B, F]`` after
+    each call, the spoofing flags of ``relay-sensed`` (:func:`leader_memory.contradicted`),
+    for the detection metrics.
+
     ``law`` (a residual actor): its law's constants ``[4]``
     (:func:`~resform.learning.networks.law_constants`) in place of the saved ones;
     :func:`load_policy_controller` gives the scenario's own with ``law_per_scenario``.
@@ -131,6 +135,12 @@ class PolicyController:
         self.memory_source = memory_source
         self.law_refresh = bool(law_refresh)
         self.law = law
+        if self.uses_memory and memory_source == "relay-sensed-law":
+            # spoofing flags for the detection metrics, as relay-sensed reports them
+            from resform.control.spoofing import SPOOF_THRESHOLD
+
+            self.threshold = SPOOF_THRESHOLD
+            self.suspected: torch.Tensor | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -138,6 +148,8 @@ class PolicyController:
         self._held: torch.Tensor | None = None
         self._law0: torch.Tensor | None = None
         self.memory: leader_memory.LeaderMemory | None = None
+        if hasattr(self, "suspected"):
+            self.suspected = None
 
     @torch.no_grad()
     def __call__(self, meas: Measurements, obs: PolicyObservation) -> torch.Tensor:
@@ -148,6 +160,8 @@ class PolicyController:
             self.memory, self_obs = leader_memory.observe(
                 self.memory, meas, self_obs, self.dt, self.memory_source,
                 getattr(self.actor.net, "leader_acc", False))
+            if hasattr(self, "suspected"):
+                self.suspected = leader_memory.contradicted(self.memory, meas, self.threshold)
         if self._held is None or self._calls % self.decision_period == 0:
             nbr, mask = obs.nbr_obs, obs.nbr_mask
             if self.n_max is not None:

@@ -301,6 +301,16 @@ def relay(mem: LeaderMemory, meas: Measurements, hops: int = RELAY_HOPS,
     return mem._replace(acc=acc)
 
 
+def contradicted(mem: LeaderMemory, meas: Measurements, threshold: float) -> Array:
+    """``[B, F]`` bool: the linked followers whose link's relative position is more than
+    ``threshold`` (m) from the estimate ``mem`` holds (after :func:`relay` with ``trust =
+    "sensed"``: a sensed chain overruled the link), the spoofing flags of ``relay-sensed``
+    and of a policy on ``memory_source = "relay-sensed-law"``."""
+    xp = array_namespace(mem.rel)
+    gap = xp.linalg.vector_norm(mem.rel - meas.leader_rel, axis=-1)
+    return meas.link_up & (gap > threshold)
+
+
 def _talk(meas: Measurements) -> tuple[Array, Array]:
     """The neighbour slots whose messages get through both ways ``[B, F, M]`` bool, and
     each slot's follower index ``[B, F, M]`` (clipped to 0 for the leader and empty slots)."""
