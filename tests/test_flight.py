@@ -842,18 +842,19 @@ def _fake_cli_config(tmp_path: Path, policy: str, first_ip: int) -> Path:
     return cfg_path
 
 
-@pytest.mark.parametrize("name", ["gat", "gat-dr", "gat-relay", "relay-reference"])
+@pytest.mark.parametrize("name", ["gat", "gat-dr", "gat-relay", "relay-reference",
+                                  "relay-sensed"])
 def test_fly_without_torch(tmp_path: Path, name: str) -> None:
     """``resform fly`` with a shipped policy (its shipped ``policy.onnx``; ``gat-dr``
-    carries its leader memory per drone) or the learning-free ``relay-reference`` in a
-    process where ``import torch`` fails: observations, memory, relay, law, leader path,
-    policy and links need no torch."""
+    carries its leader memory per drone) or a learning-free law (``relay-reference``,
+    ``relay-sensed``) in a process where ``import torch`` fails: observations, memory,
+    relay, sensed chain, law, leader path, policy and links need no torch."""
     import subprocess
     import sys
 
     from resform.learning.locate import shipped_policy_names
 
-    law = name == "relay-reference"
+    law = name in ("relay-reference", "relay-sensed")
     if not law and name not in shipped_policy_names():
         pytest.skip(f"the shipped policy {name} is not installed")
     cfg_path = _fake_cli_config(tmp_path, name, 40)
