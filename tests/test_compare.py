@@ -155,3 +155,53 @@ def test_cli_merge_joins_an_earlier_run_into_one_table(tmp_path):
     assert rep["variants"]["nbr-displacement"] == json.loads(
         (one / "compare.json").read_text())["variants"]["nbr-displacement"]
     assert "`nbr-displacement` is taken from" in (two / "compare.md").read_text()
+
+
+def _trained(seeds: list[int], val: list[float], ef: list[float]) -> dict:
+    def stats(x):
+        return {"formation_error": cmp.mean_ci(x), "collision_rate": cmp.mean_ci([0.0] * len(x))}
+    trials = [f"seed{s}__lr=0.0003" for s in seeds]
+    pick = min(range(len(seeds)), key=lambda i: val[i])
+    return {"kind": "rl", "config": {"algo": "ppo"}, "selected": {"lr": 0.0003},
+            "validation_score": {'{"lr": 0.0003}': sum(val) / len(val)},
+            "validation_per_trial": dict(zip(trials, val, strict=True)), "seeds": seeds,
+            "pick": {"trial": trials[pick], "seed": seeds[pick], "source": f"/runs/{pick}"},
+            "missions": {"circle": stats(ef)}, "robustness": {"dos-all=3.0": stats(ef)}}
+
+
+def test_merge_joins_one_variant_trained_in_two_pieces(tmp_path):
+    """Seeds 0-2 in an earlier report, 3-4 here: one entry over five seeds, every interval
+    recomputed from the per-seed values, the seed rule over all five; overlapping seeds
+    keep this report's entry; another grid point is refused."""
+    earlier = tmp_path / "earlier.json"
+    old = _report({"gat-estimate": "old"})
+    old["variants"]["gat-estimate"] = _trained([0, 1, 2], [0.30, 0.20, 0.40], [1.0, 2.0, 3.0])
+    earlier.write_text(json.dumps(old))
+    rep = _report({"gat-estimate": "new"})
+    rep["variants"]["gat-estimate"] = _trained([3, 4], [0.25, 0.35], [4.0, 5.0])
+    cmp.merge_reports(rep, [earlier])
+    got = rep["variants"]["gat-estimate"]
+    assert got["seeds"] == [0, 1, 2, 3, 4]
+    assert got["missions"]["circle"]["formation_error"] == cmp.mean_ci([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert got["pick"]["seed"] == 1 and got["pick"]["source"] == "/runs/1"
+    assert got["validation_score"] == {'{"lr": 0.0003}': pytest.approx(0.30)}
+    assert rep["merged"]["gat-estimate"]["seeds"] == [0, 1, 2]
+    assert list(got["validation_per_trial"]) == [f"seed{s}__lr=0.0003" for s in range(5)]
+    # the earlier piece second in the other order: still in seed order
+    late = _report({"gat-estimate": "x"})
+    late["variants"]["gat-estimate"] = _trained([0, 1, 2], [0.30, 0.20, 0.40], [1.0, 2.0, 3.0])
+    first = tmp_path / "first.json"
+    first.write_text(json.dumps({**old, "variants": {
+        "gat-estimate": _trained([3, 4], [0.25, 0.35], [4.0, 5.0])}}))
+    cmp.merge_reports(late, [first])
+    assert list(late["variants"]["gat-estimate"]["validation_per_trial"]) == [
+        f"seed{s}__lr=0.0003" for s in range(5)]
+    assert late["variants"]["gat-estimate"]["missions"] == got["missions"]
+    rep = _report({"gat-estimate": "new"})
+    rep["variants"]["gat-estimate"] = _trained([2, 3], [0.25, 0.35], [4.0, 5.0])
+    cmp.merge_reports(rep, [earlier])
+    assert rep["variants"]["gat-estimate"]["seeds"] == [2, 3]  # a seed in common: ours wins
+    other = _trained([3, 4], [0.25, 0.35], [4.0, 5.0])
+    other["selected"] = {"lr": 0.001}
+    with pytest.raises(ValueError, match="selected differs"):
+        cmp.join_seeds(other, old["variants"]["gat-estimate"], "earlier.json")

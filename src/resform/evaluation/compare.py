@@ -532,6 +532,53 @@ MERGE_KEYS = ("steps", "layout", "estimator", "validation", "missions", "cells",
               "episode_steps")
 
 
+def _seeds_of(entry: dict[str, Any]) -> list[int] | None:
+    seeds = entry.get("seeds")
+    return seeds if seeds and all(isinstance(s, int) for s in seeds) else None
+
+
+def join_seeds(here: dict[str, Any], earlier: dict[str, Any], where: str) -> dict[str, Any]:
+    """One trained variant's entry from two reports with disjoint training seeds (seeds
+    0-2 in one session, 3-4 in a later one whose run directories do not hold the first):
+    every statistic recomputed (:func:`mean_ci`) over the union of the per-seed values,
+    the validation scores joined, and the pick the seed rule's over the union. Both must
+    have the same config and the same single selected grid point; ``where`` names the
+    earlier file in an error."""
+    a, b = _seeds_of(here), _seeds_of(earlier)
+    if a is None or b is None or set(a) & set(b):
+        raise ValueError(f"compare --merge {where}: seeds {b} there and {a} here are not "
+                         "two disjoint sets")
+    for key in ("kind", "config", "selected"):
+        if here.get(key) != earlier.get(key):
+            raise ValueError(f"compare --merge {where}: {key} differs "
+                             f"({earlier.get(key)!r} there, {here.get(key)!r} here)")
+    if len(here["validation_score"]) != 1 or len(earlier["validation_score"]) != 1:
+        raise ValueError(f"compare --merge {where}: seeds are joined at one grid point only")
+    seeds = sorted(a + b)
+
+    def joined(mine: dict, theirs: dict) -> dict:
+        out = {}
+        for name in mine:
+            out[name] = {}
+            for metric in mine[name]:
+                by_seed = dict(zip(a, mine[name][metric]["values"], strict=True))
+                by_seed.update(zip(b, theirs[name][metric]["values"], strict=True))
+                out[name][metric] = mean_ci([by_seed[s] for s in seeds])
+        return out
+
+    # per seed, in seed order (an entry's trials are in the order of its seeds)
+    pairs = sorted([*zip(a, here["validation_per_trial"].items(), strict=True),
+                    *zip(b, earlier["validation_per_trial"].items(), strict=True)])
+    val = dict(trial for _, trial in pairs)
+    best = min(val, key=val.get)
+    pick = here["pick"] if best == here["pick"]["trial"] else earlier["pick"]
+    return {**here, "validation_score": {next(iter(here["validation_score"])):
+                                         float(np.mean(list(val.values())))},
+            "validation_per_trial": val, "seeds": seeds, "pick": pick,
+            "missions": joined(here["missions"], earlier["missions"]),
+            "robustness": joined(here["robustness"], earlier["robustness"])}
+
+
 def merge_reports(report: dict[str, Any], earlier: Sequence[str | Path]) -> dict[str, Any]:
     """Add to ``report`` every variant of the ``earlier`` ``compare.json`` files that it
     lacks, so that a protocol run in pieces (several machines, several sessions whose run
@@ -539,7 +586,9 @@ def merge_reports(report: dict[str, Any], earlier: Sequence[str | Path]) -> dict
     ``MERGE_KEYS`` and, for each RL variant taken, its algorithm's grid; a mismatch is an
     error naming the field. The variants taken are listed in ``report["merged"]`` with
     their file and the commit recorded there (``None`` for a report older than that
-    field)."""
+    field). A trained variant that both have with disjoint training seeds is joined
+    (:func:`join_seeds`; ``report["merged"]`` lists the seeds taken); with any seed in
+    common, this report's entry wins."""
     proto = report["protocol"]
     for path in earlier:
         other = json.loads(Path(path).read_text())
@@ -549,6 +598,14 @@ def merge_reports(report: dict[str, Any], earlier: Sequence[str | Path]) -> dict
                                  f"({other['protocol'].get(key)!r} there, "
                                  f"{proto.get(key)!r} here)")
         for v, entry in other["variants"].items():
+            mine = report["variants"].get(v)
+            if (mine is not None and mine["kind"] != "classical" and _seeds_of(mine)
+                    and _seeds_of(entry) and not set(mine["seeds"]) & set(entry["seeds"])):
+                report["variants"][v] = join_seeds(mine, entry, str(path))
+                report.setdefault("merged", {})[v] = {"file": str(path),
+                                                      "commit": other.get("commit"),
+                                                      "seeds": entry["seeds"]}
+                continue
             if v in report["variants"] or v in proto["variants"]:
                 continue  # what this run has (or was asked for) wins
             if entry["kind"] == "rl":
@@ -700,8 +757,9 @@ def write_markdown(report: dict[str, Any], out: Path) -> str:
                                                      if report.get("missing") else ""), ""]
     lines += [f"Protocol: `{json.dumps(report['protocol'])}`", ""]
     merged = report.get("merged", {})
-    lines += [f"- `{v}` is taken from `{src['file']}` (commit "
-              f"{src['commit'] or 'not recorded'})." for v, src in merged.items()]
+    lines += [f"- `{v}`{' seeds ' + str(src['seeds']) if 'seeds' in src else ''} is taken "
+              f"from `{src['file']}` (commit {src['commit'] or 'not recorded'})."
+              for v, src in merged.items()]
     lines += [""] if merged else []
     lines += ["## Selection (validation set only)", "",
               "| variant | seeds | selected grid point | validation mean e_f per grid point "
