@@ -8,12 +8,13 @@ scenario only, and skipped when ``RESFORM_SKIP_COMPILE=1``.
 from __future__ import annotations
 
 import os
+import sys
 
 import pytest
 import torch
 
 from resform.simulation.core import SimParams, Simulator, make_step_fn, reset, step
-from resform.simulation.observation import select_nearest
+from resform.simulation.observation import select_nearest, sorting_network
 from resform.simulation.scenario import load_scenario, validate_scenario_dict
 
 STEPS = 50
@@ -88,7 +89,7 @@ def _compare(scen, fast, batch: int = 32, seed: int = 0, steps: int = STEPS) -> 
 
 
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
-@pytest.mark.parametrize("select", ["sort", "topk", "rank"])
+@pytest.mark.parametrize("select", ["sort", "topk", "network"])
 def test_eager_fast_path_matches_reference(name, select):
     _compare(SCENARIOS[name](), lambda p: make_step_fn(p, compiled=False, select=select))
 
@@ -98,7 +99,7 @@ def test_fast_path_long_run_same_trajectory():
     reference trajectory."""
     scen = two_attackers()
     params = SimParams.from_scenario(scen)
-    fn = make_step_fn(params, compiled=False, select="rank")
+    fn = make_step_fn(params, compiled=False, select="network")
     gen = torch.Generator().manual_seed(3)
     s_ref = s_fast = reset(params, 16, gen).state
     for _ in range(STEPS):
@@ -115,7 +116,7 @@ def test_select_methods_agree_and_break_ties_by_id():
     in_range = (d <= 0.5) & (torch.rand(64, 5, 7, generator=gen) < 0.8)
     for n_max in (1, 3, 6):
         idx_s, m_s = select_nearest(d, in_range, n_max, "sort")
-        idx_r, m_r = select_nearest(d, in_range, n_max, "rank")
+        idx_r, m_r = select_nearest(d, in_range, n_max, "network")
         assert torch.equal(m_s, m_r)
         assert torch.equal(torch.where(m_s, idx_s, -1), torch.where(m_r, idx_r, -1))
         # nearest first, then lower id
@@ -169,3 +170,33 @@ def test_simulator_fast_flag():
     s_ref, s_fast = ref.reset(8).state, fast.reset(8).state
     a = torch.zeros(8, scen.n_followers, 4)
     _assert_same(ref.step(s_ref, a), fast.step(s_fast, a), "Simulator")
+
+
+@pytest.mark.parametrize("n,n_keep", [(1, 1), (2, 1), (5, 5), (7, 6), (8, 3), (13, 6), (26, 6)])
+def test_sorting_network_sorts_the_kept_outputs(n, n_keep):
+    """Every kept position ends with the right order statistic, on random inputs with ties,
+    and a sorted input needs no swap (the comparators face the right way)."""
+    pairs = sorting_network(n, n_keep)
+    assert all(0 <= a < b < n for a, b in pairs)
+    gen = torch.Generator().manual_seed(n)
+    for trial in range(300):
+        vals = torch.randint(0, 5 if trial % 2 else 1000, (n,), generator=gen).tolist()
+        out = list(vals)
+        for a, b in pairs:
+            if out[b] < out[a]:
+                out[a], out[b] = out[b], out[a]
+        assert out[:n_keep] == sorted(vals)[:n_keep]
+    assert len(sorting_network(7, 6)) == 16 and len(sorting_network(26, 6)) < len(
+        sorting_network(26, 26))
+
+
+def test_tune_malloc_is_idempotent_and_can_be_turned_off(monkeypatch):
+    from resform import allocator
+
+    first = allocator.tune_malloc()
+    assert isinstance(first, bool) and allocator.tune_malloc() is first
+    monkeypatch.setattr(allocator, "_done", None)
+    monkeypatch.setenv("RESFORM_MALLOC_TUNING", "0")
+    assert allocator.tune_malloc() is False
+    if sys.platform.startswith("linux") and os.path.exists("/lib/x86_64-linux-gnu/libc.so.6"):
+        assert first is True  # glibc takes both values

@@ -143,7 +143,7 @@ def test_target_probability_draws_per_episode():
     assert out.metrics["attacked"].any() and always.metrics["attacked"].all()
 
 
-@pytest.mark.parametrize("select", ["sort", "rank"])
+@pytest.mark.parametrize("select", ["sort", "network"])
 def test_observation_code_gives_the_same_values_on_numpy(select):
     """The flight runtime feeds NumPy arrays to the very functions the simulator feeds torch
     tensors: same neighbours, same observation, same jamming, on random swarms with ties

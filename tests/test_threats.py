@@ -865,7 +865,7 @@ def _compare_combined(fn_of, steps: int, atol: float, lean: bool = False) -> Non
 
 
 def test_eager_fast_path_matches_reference_with_every_mechanism():
-    _compare_combined(lambda p: make_step_fn(p, compiled=False, select="rank"), 30, 0.0)
+    _compare_combined(lambda p: make_step_fn(p, compiled=False, select="network"), 30, 0.0)
 
 
 @pytest.mark.skipif(os.environ.get("RESFORM_SKIP_COMPILE") == "1",

@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+from resform.allocator import tune_malloc
 from resform.simulation.scenario import BUILTIN_MISSIONS, ScenarioError
 
 
@@ -387,6 +388,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    tune_malloc()  # every command steps the simulator or trains: see resform.allocator
     episodes = getattr(args, "episodes", None)  # None: the command's own default
     if episodes is not None and episodes < 1:
         print("resform: --episodes must be >= 1", file=sys.stderr)

@@ -64,6 +64,9 @@ def _with_threads(fn: Callable[..., Any], threads: int, args: tuple) -> Any:
     ``OMP_NUM_THREADS=1``; the driver's count keeps results bitwise equal to a local run)."""
     import torch
 
+    from resform.allocator import tune_malloc
+
+    tune_malloc()
     torch.set_num_threads(threads)
     return fn(*args)
 

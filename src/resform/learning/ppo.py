@@ -60,6 +60,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from resform.allocator import tune_malloc
 from resform.learning.checkpoint import flatten_optimizer, restore_optimizer
 from resform.learning.config import ConfigError, PPOConfig
 from resform.learning.networks import LINK_FLAG, Actor, Critic, scenario_law_constants
@@ -662,6 +663,7 @@ class Trainer:
 
 def build_trainer(cfg: PPOConfig) -> Trainer:
     """A fresh trainer for ``cfg`` (networks seeded with ``cfg.seed``)."""
+    tune_malloc()  # fewer page faults in rollout and update (resform.allocator)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     scenarios = load_training_pool(cfg.scenario)

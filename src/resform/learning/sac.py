@@ -24,6 +24,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from resform.allocator import tune_malloc
 from resform.learning.checkpoint import flatten_optimizer, restore_optimizer
 from resform.learning.config import SACConfig
 from resform.learning.networks import LINK_FLAG, Actor, QCritic
@@ -279,6 +280,7 @@ class SACTrainer:
 
 
 def build_sac_trainer(cfg: SACConfig) -> SACTrainer:
+    tune_malloc()  # fewer page faults in rollout and update (resform.allocator)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     scen = load_scenario(cfg.scenario)

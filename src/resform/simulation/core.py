@@ -552,7 +552,7 @@ def make_step_fn(params: SimParams, compiled: bool | str = False, *,
             per function); a failure raises. ``"auto"``: compiled, falling back to eager
             with a warning when compilation fails.
         select: neighbour selection (:func:`~resform.simulation.observation.select_nearest`);
-            default ``"rank"`` when compiled (it fuses), ``"sort"`` (as :func:`step`) in eager.
+            default ``"network"`` when compiled (it fuses), ``"sort"`` (as :func:`step`) in eager.
         dynamic, options: passed to ``torch.compile``. ``dynamic=False`` (default):
             specialised to each batch size, measured ~30% faster than a shape-generic graph;
             default options on a CPU: ``{"cpp.simdlen": 1}`` (scalar loops, measured ~2x
@@ -568,7 +568,7 @@ def make_step_fn(params: SimParams, compiled: bool | str = False, *,
     if mode not in STEP_MODES:
         raise ValueError(f"make_step_fn: compiled must be a bool or one of {STEP_MODES}, "
                          f"got {compiled!r}")
-    sel = select or ("sort" if mode == "eager" else "rank")
+    sel = select or ("sort" if mode == "eager" else "network")
 
     def pure(state: SimState, action: torch.Tensor) -> StepOutput:
         return _step_impl(params, state, action, sel)

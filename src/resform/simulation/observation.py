@@ -42,6 +42,7 @@ give the same values.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, NamedTuple
 
 from array_api_compat import array_namespace, device
@@ -148,7 +149,38 @@ def follower_self_mask(n_followers: int, device: Any = None, xp: Any = None) -> 
     return cols[None, :] == rows[:, None] + 1
 
 
-SELECT_METHODS = ("sort", "topk", "rank")
+SELECT_METHODS = ("sort", "topk", "network")
+
+
+@functools.cache
+def sorting_network(n: int, n_keep: int) -> tuple[tuple[int, int], ...]:
+    """The compare-exchange pairs ``(a, b)``, ``a < b``, of Batcher's odd-even merge sort of
+    ``n`` items, keeping only those that decide the first ``n_keep`` outputs.
+
+    Applied in order (each pair puts the smaller item at ``a``), they sort any input, so
+    positions ``0..n_keep-1`` then hold the ``n_keep`` smallest in order. Built for the next
+    power of two and cut to ``n`` (an item beyond ``n`` would be larger than all, so its
+    comparators never swap); then, walking back from the end, a pair is kept only if one
+    of its positions is still needed. Pairs for n = 7: 16; 13: 48 (42 for 6 kept); 26: 147
+    (113 for 6 kept).
+    """
+    pairs = []
+    p = 1
+    while p < n:
+        k = p
+        while k >= 1:
+            for j in range(k % p, n - k, 2 * k):
+                for i in range(min(k, n - j - k)):
+                    if (i + j) // (2 * p) == (i + j + k) // (2 * p):
+                        pairs.append((i + j, i + j + k))
+            k //= 2
+        p *= 2
+    needed, kept = set(range(n_keep)), []
+    for a, b in reversed(pairs):
+        if a in needed or b in needed:
+            kept.append((a, b))
+            needed |= {a, b}
+    return tuple(reversed(kept))
 
 
 def select_nearest(
@@ -166,14 +198,16 @@ def select_nearest(
             cut to ``n_max``;
             ``"topk"`` (torch only): ``torch.topk`` (cheaper when ``n_max`` << N; its order
             among equal distances is not defined, so ties are not id-ordered with it);
-            ``"rank"``: each candidate's rank counted by pairwise comparison, then each
-            slot picks the candidate of its rank by a one-hot sum; only elementwise ops
-            and small reductions, O(N^2) per follower, which ``torch.compile`` fuses into
-            plain loops (no sort call), the fastest compiled on a CPU for small N.
+            ``"network"``: a sorting network (:func:`sorting_network`) over the N
+            candidates' (distance, id) pairs, unrolled into elementwise ``where`` calls on
+            ``[B, F]`` tensors: no sort call and no data-dependent branch, so
+            ``torch.compile`` fuses it into one loop over the followers. The fastest
+            compiled on a CPU (``benchmarks/select_nearest.py``).
 
     Returns:
-        ``near_idx`` ``[B, F, n_max]`` int64 agent ids (arbitrary where masked) and ``mask``
-        ``[B, F, n_max]`` bool, True for filled slots (the in-range count, front-filled).
+        ``near_idx`` ``[B, F, n_max]`` int64 agent ids, each in ``[0, N)`` (arbitrary where
+        masked) and ``mask`` ``[B, F, n_max]`` bool, True for filled slots (the in-range
+        count, front-filled).
     """
     xp = array_namespace(d_f)
     dev = device(d_f)
@@ -190,22 +224,20 @@ def select_nearest(
         key = torch.where(in_range, d_f, float("inf"))
         near_idx = torch.topk(key, n_max, dim=-1, largest=False, sorted=True).indices
         return near_idx, mask
-    if method != "rank":
+    if method != "network":
         raise ValueError(f"select_nearest: unknown method {method!r}, expected one of "
                          f"{SELECT_METHODS}")
     N = d_f.shape[-1]
-    ids = xp.arange(N, device=dev)
     # Out of range sorts last; a finite sentinel (compiled code may assume finite math).
     key = xp.where(in_range, d_f, xp.finfo(d_f.dtype).max)
-    kj, kk = key[..., :, None], key[..., None, :]  # [..., j, 1], [..., 1, k]
-    # k sorts before j: strictly closer, or as close with a lower id (a strict total
-    # order, so the ranks are a permutation of 0..N-1).
-    before = xp.where(ids[None, :] < ids[:, None], kk <= kj, kk < kj)
-    rank = xp.sum(xp.astype(before, xp.int64), axis=-1)  # [B, F, N]
-    # Slot s holds the one candidate whose rank is s.
-    hit = rank[..., None, :] == slots[:, None]  # [B, F, n_max, N]
-    near_idx = xp.sum(xp.where(hit, ids, 0), axis=-1)
-    return near_idx, mask
+    keys = [key[..., k] for k in range(N)]
+    ids = [xp.full(key.shape[:-1], k, dtype=xp.int64, device=dev) for k in range(N)]
+    for a, b in sorting_network(N, n_max):
+        # (distance, id) order: a strict total order, so the result is the stable sort's.
+        swap = (keys[b] < keys[a]) | ((keys[b] == keys[a]) & (ids[b] < ids[a]))
+        keys[a], keys[b] = xp.where(swap, keys[b], keys[a]), xp.where(swap, keys[a], keys[b])
+        ids[a], ids[b] = xp.where(swap, ids[b], ids[a]), xp.where(swap, ids[a], ids[b])
+    return xp.stack(ids[:n_max], axis=-1), mask
 
 
 def measure(
@@ -248,25 +280,20 @@ def measure(
     in_range = (d_f <= comm_range) & ~self_mask
     near_idx, mask = select_nearest(d_f, in_range, n_max, select)
 
-    # Gathers from tables with one zero row appended (index N), pointed at by the empty
-    # slots: the empty slots of nbr_vel and nbr_offset come out zero without a select.
-    pad = xp.reshape(xp.where(mask, near_idx, N), (B, F * n_max, 1))
-    zrow = xp.zeros((B, 1, 3), dtype=pos.dtype, device=dev)
-    p_j = xp.take_along_axis(xp.concat([pos, zrow], axis=1), pad, axis=1)
-    v_j = xp.take_along_axis(xp.concat([vel, zrow], axis=1), pad, axis=1)
-    # rel_off[i, j] = p*_1j - p*_1i for follower i, agent j (row N: zeros); flattened.
+    # Gathers by plain integer-array indexing: every id is a valid row, so the compiled
+    # loads need no index wrapping (take_along_axis costs ~2x more there, measured), and
+    # the empty slots are zeroed by a where (not a product: no NaN leaks from a drone
+    # out of range).
+    b_ix = xp.arange(B, device=dev)[:, None, None]
+    f_ix = xp.arange(F, device=dev)[None, :, None]
+    m3 = mask[..., None]
+    zero = xp.zeros((), dtype=pos.dtype, device=dev)
     offsets = offsets_all[1:, :]
-    table = xp.concat([offsets_all, xp.zeros((1, 3), dtype=offsets_all.dtype, device=dev)])
-    real = xp.astype(xp.arange(N + 1, device=dev) < N, offsets_all.dtype)[None, :, None]
-    rel_off = (table[None, :, :] - offsets[:, None, :]) * real  # [F, N + 1, 3]
-    row = xp.arange(F, device=dev)[:, None] * (N + 1)  # [F, 1]
-    flat = xp.reshape(xp.reshape(pad, (B, F, n_max)) + row, (-1,))
-    nbr_offset = xp.reshape(xp.take(xp.reshape(rel_off, (F * (N + 1), 3)), flat, axis=0),
-                            (B, F, n_max, 3))
-    m3 = xp.astype(mask[..., None], pos.dtype)
     p_i = pos[:, 1:, :]
-    nbr_rel = (xp.reshape(p_j, (B, F, n_max, 3)) - p_i[:, :, None, :]) * m3
-    nbr_vel = xp.reshape(v_j, (B, F, n_max, 3))
+    nbr_rel = xp.where(m3, pos[b_ix, near_idx] - p_i[:, :, None, :], zero)
+    nbr_vel = xp.where(m3, vel[b_ix, near_idx], zero)
+    rel_off = offsets_all[None, :, :] - offsets[:, None, :]  # [F, N, 3] p*_1j - p*_1i
+    nbr_offset = xp.where(m3, rel_off[f_ix, near_idx], zero)
     nbr_index = xp.where(mask, near_idx, -1)
 
     l3 = xp.astype(link_up[..., None], pos.dtype)
