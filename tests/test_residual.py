@@ -384,6 +384,49 @@ def test_a_correction_gated_to_jammed_followers_leaves_linked_ones_the_law():
         PPOConfig(scenario="circle", correction="jammed")
 
 
+def test_a_stale_gated_correction_grows_with_the_estimates_age():
+    """``correction = "stale"``: with a large learned correction, a linked row and a jammed
+    row on a fresh estimate (age 0) command the law alone; at half of ``correction_age``
+    the correction is part of its bound (the gate follows the age feature); from
+    ``correction_age`` on, and with no sample yet (feature 1), the whole of it, as
+    ``"jammed"``. It needs the memory and a residual; the age is saved with the weights."""
+    from pydantic import ValidationError
+
+    from resform.learning.config import PPOConfig
+    from resform.learning.networks import MEMORY_AGE
+    from resform.simulation.memory import AGE_SCALE
+
+    scen = load_scenario("circle-no-attack")
+    stale = _relay_reference_actor(scen, residual_source="memory", correction="stale",
+                                   correction_age=1.0)
+    jammed = _relay_reference_actor(scen, residual_source="memory", correction="jammed")
+    jammed.load_state_dict(stale.state_dict())
+    with torch.no_grad():
+        stale.net.trunk[-1].bias.fill_(3.0)
+        jammed.net.trunk[-1].bias.fill_(3.0)
+    ages = [0.0, 0.0, 0.5, 1.0, 4.0]
+    x = torch.randn(6, 20) * 0.1
+    x[:, 9] = torch.tensor([1.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # row 0 linked
+    x[:5, MEMORY_AGE] = torch.tensor([a / (a + AGE_SCALE) for a in ages])
+    x[5, MEMORY_AGE] = 1.0  # no sample yet
+    nbr, mask = torch.randn(6, scen.n_max, 6), torch.ones(6, scen.n_max, dtype=torch.bool)
+    with torch.no_grad():
+        law = stale.law_on_observation(x)
+        d_stale, d_jam = stale(x, nbr, mask) - law, jammed(x, nbr, mask) - law
+    assert float(d_stale[:2].abs().max()) == 0.0  # linked; jammed on a fresh estimate
+    assert float(d_jam[1].abs().min()) > 0.019  # "jammed" corrects the fresh one too
+    ratio = float(d_stale[2, 0] / d_jam[2, 0])
+    full = 1.0 / (1.0 + AGE_SCALE)
+    assert ratio == pytest.approx((0.5 / 5.5) / full, rel=1e-4) and 0.4 < ratio < 0.6
+    torch.testing.assert_close(d_stale[3:], d_jam[3:])
+    with pytest.raises(ValueError, match="memory"):
+        Actor("flatten", 3, 16, residual=0.1, correction="stale")
+    with pytest.raises(ValidationError, match="memory"):
+        PPOConfig(scenario="circle", residual=0.02, correction="stale")
+    with pytest.raises(ValidationError, match="correction_age"):
+        PPOConfig(scenario="circle", correction_age=0.0)
+
+
 def test_a_law_per_scenario_flies_relay_reference_on_the_quadrotor():
     """Known answer (``law_per_scenario``): an actor saved with the point mass's law
     (tau 0.1 s, a pool's first member), its correction zeroed, given the quadrotor's own

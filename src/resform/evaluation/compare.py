@@ -244,6 +244,15 @@ VARIANTS["gat-relay-law-jam-own-noise-dr"] = {**VARIANTS["gat-relay-law-jam-own-
 # gat-relay-law-jam-own-noise-dr in that only.
 VARIANTS["gat-relay-sensed-jam-own-noise-dr"] = {**VARIANTS["gat-relay-law-jam-own-noise-dr"],
                                                  "memory_source": "relay-sensed-law"}
+# the shipped gat-dr (gat-relay-sensed-jam-own-noise-dr) trailed its own law, relay-sensed,
+# by 1.7 mm on validation and most where the link drops for a step or two (robustness
+# loss = 0.3: 0.0098 against relay-reference's 0.0040; loss = 0.8: 0.0209 against
+# 0.0059): its correction acts on any jammed follower, also where the estimate the law
+# flies on is a step old and exact. correction = "stale" scales it by that estimate's age
+# (0 fresh, 1 from correction_age = 1 s); it differs from
+# gat-relay-sensed-jam-own-noise-dr in that only.
+VARIANTS["gat-relay-sensed-stale-own-noise-dr"] = {
+    **VARIANTS["gat-relay-sensed-jam-own-noise-dr"], "correction": "stale"}
 #: The displacement law on a link estimator fitted by regression, one per encoder.
 ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",
                                       "est-flatten": "flatten"}

@@ -169,10 +169,17 @@ class PPOConfig(_Config):
         "(with residual > 0): estimate (the link fields the trunk acts on: with fuse = "
         "estimate, the link readout's) | memory (ours, issue 14; needs memory = true: the "
         "remembered or relayed fields, relay-reference's; the network then only corrects)")
-    correction: Literal["always", "jammed"] = _f(
+    correction: Literal["always", "jammed", "stale"] = _f(
         "always", "which followers the residual actor's learned correction acts on (with "
         "residual > 0): always | jammed (ours, issue 14): only a follower whose link flag "
-        "is down; a linked one flies the law alone, exactly as precise as it")
+        "is down; a linked one flies the law alone, exactly as precise as it | stale (ours, "
+        "issue 14; needs memory = true): as jammed, and scaled by the staleness of the leader "
+        "estimate the law flies on, from 0 at a fresh one (a link sample lost a step ago, a "
+        "relayed or range-sensed estimate) to 1 at correction_age seconds or no sample yet")
+    correction_age: float = _f(
+        1.0, "with correction = stale: the memory age (s) at which the correction's gate "
+        "reaches 1; it rises as the age feature age / (age + 5 s) does, from 0 at age 0",
+        gt=0.0)
     law_refresh: bool = _f(False, "residual actors (ours, issue 14): between two decisions "
                            "the law part of the held action follows the measurements at "
                            "every simulator step; the executed action is the held one plus "
@@ -214,9 +221,13 @@ class PPOConfig(_Config):
         if self.residual_source == "memory" and not (self.memory and self.residual > 0):
             raise ValueError("config field 'residual_source': 'memory' puts the residual law on "
                              "the leader memory, so it needs memory = true and residual > 0")
-        if self.correction == "jammed" and not self.residual > 0:
-            raise ValueError("config field 'correction': 'jammed' gates the residual actor's "
-                             f"correction, so it needs residual > 0 (residual is {self.residual})")
+        if self.correction != "always" and not self.residual > 0:
+            raise ValueError(f"config field 'correction': {self.correction!r} gates the residual "
+                             f"actor's correction, so it needs residual > 0 (residual is "
+                             f"{self.residual})")
+        if self.correction == "stale" and not self.memory:
+            raise ValueError("config field 'correction': 'stale' reads the leader memory's age, "
+                             "so it needs memory = true")
         if self.residual_noise and not self.residual > 0:
             raise ValueError("config field 'residual_noise': scales the exploration by the "
                              f"residual's bound, so it needs residual > 0 (residual is "

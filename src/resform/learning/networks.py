@@ -25,7 +25,7 @@ from torch import nn
 from resform.control.classical import KP, KV
 from resform.learning.encoders import make_encoder
 from resform.simulation.core import ACTION_DIM, velocity_time_constant
-from resform.simulation.memory import ACC_DIM, MEMORY_DIM
+from resform.simulation.memory import ACC_DIM, AGE_SCALE, MEMORY_DIM
 from resform.simulation.observation import OBS_NBR_DIM, OBS_SELF_DIM
 from resform.simulation.scenario import Scenario
 
@@ -405,7 +405,7 @@ RESIDUAL_LAWS = {"displacement": displacement_action, "reference": reference_act
 #: (``PPOConfig.residual_source``).
 RESIDUAL_SOURCES = ("estimate", "memory")
 #: Which followers a residual actor's learned correction acts on (``PPOConfig.correction``).
-CORRECTIONS = ("always", "jammed")
+CORRECTIONS = ("always", "jammed", "stale")
 
 
 class Actor(nn.Module):
@@ -429,14 +429,17 @@ class Actor(nn.Module):
                  init_log_std: float = math.log(1.0 / 3.0), normalize: bool = False,
                  residual: float = 0.0, tau: float = 0.1, v_max: float = 3.0,
                  residual_law: str = "displacement", residual_source: str = "estimate",
-                 correction: str = "always", **net_options: Any) -> None:
+                 correction: str = "always", correction_age: float = 1.0,
+                 **net_options: Any) -> None:
         """``net_options``: the :class:`EncodedMLP` options (``fuse``, ``memory``,
         ``memory_fuse``, ``leader_acc``). ``residual_source`` (``PPOConfig``): where the
         law reads a jammed follower's leader data, ``"estimate"`` (the link fields the
         trunk acts on) or ``"memory"`` (:meth:`law_on_observation`, the remembered or
         relayed fields, as ``relay-reference``). ``correction = "jammed"`` (``PPOConfig``):
         the learned correction acts on jammed followers only (link flag down); a linked one
-        flies the law alone."""
+        flies the law alone. ``correction = "stale"``: as ``"jammed"``, times the gate
+        ``min(1, f / f(correction_age))`` of the memory's age feature ``f = age / (age + 5 s)``
+        (1 with no sample yet): 0 on a fresh estimate, 1 from ``correction_age`` seconds."""
         super().__init__()
         self.net = EncodedMLP(encoder, n_max, ACTION_DIM, hidden, normalize, **net_options)
         self.log_std = nn.Parameter(torch.full((ACTION_DIM,), float(init_log_std)))
@@ -454,6 +457,11 @@ class Actor(nn.Module):
         if correction not in CORRECTIONS:
             raise ValueError(f"correction must be one of {CORRECTIONS}, not {correction!r}")
         self.correction = correction
+        if correction == "stale" and not self.net.memory:
+            raise ValueError("correction 'stale' reads the leader memory's age (memory = true)")
+        if not correction_age > 0:
+            raise ValueError(f"correction_age must be > 0 s, not {correction_age!r}")
+        self.correction_age = float(correction_age)
         if self.residual > 0:
             self.register_buffer("law", law_constants(tau, v_max))
 
@@ -473,8 +481,11 @@ class Actor(nn.Module):
             acc = self_obs[..., ACC_COLUMNS] if self.net.leader_acc else None
             base = RESIDUAL_LAWS[self.residual_law](self_obs[..., 0:3], link, law, acc)
         corr = torch.tanh(out)
-        if self.correction == "jammed":  # linked: the law alone, as precise as it is
+        if self.correction != "always":  # linked: the law alone, as precise as it is
             corr = corr * (self_obs[..., LINK_FLAG:LINK_FLAG + 1] < 0.5).to(corr.dtype)
+        if self.correction == "stale":  # a fresh estimate: the law alone, as it is exact
+            full = self.correction_age / (self.correction_age + AGE_SCALE)
+            corr = corr * (self_obs[..., MEMORY_AGE:MEMORY_AGE + 1] / full).clamp(max=1.0)
         return (base + self.residual * corr).clamp(-1.0, 1.0)
 
     def law_on_observation(self, self_obs: torch.Tensor,

@@ -43,7 +43,8 @@ def load_actor(name_or_dir: str | Path) -> tuple[Actor, dict[str, str]]:
                       residual=float(meta.get("residual", "0")),
                       residual_law=meta.get("residual_law", "displacement"),
                       residual_source=meta.get("residual_source", "estimate"),
-                      correction=meta.get("correction", "always"))
+                      correction=meta.get("correction", "always"),
+                      correction_age=float(meta.get("correction_age", "1.0")))
         actor.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("actor.")})
     except (KeyError, RuntimeError, ValueError) as exc:
         raise CheckpointError(f"{path}: weights do not match a resform actor: {exc}") from exc

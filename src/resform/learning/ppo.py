@@ -568,6 +568,7 @@ class Trainer:
                 "residual": str(self.cfg.residual), "residual_law": self.cfg.residual_law,
                 "residual_source": self.cfg.residual_source,
                 "correction": self.cfg.correction,
+                "correction_age": str(self.cfg.correction_age),
                 "law_refresh": str(int(self.cfg.law_refresh)),
                 "law_per_scenario": str(int(self.cfg.law_per_scenario)),
                 "decision_period": str(self.cfg.decision_period),
@@ -682,6 +683,7 @@ def build_trainer(cfg: PPOConfig) -> Trainer:
     actor = Actor(cfg.encoder, n_max, cfg.hidden, cfg.init_log_std, cfg.normalize,
                   residual=cfg.residual, residual_law=cfg.residual_law,
                   residual_source=cfg.residual_source, correction=cfg.correction,
+                  correction_age=cfg.correction_age,
                   tau=velocity_time_constant(scen),
                   v_max=scen.dynamics.v_max, fuse=cfg.fuse, memory=cfg.memory,
                   memory_fuse=cfg.memory_fuse, leader_acc=cfg.leader_acc)
