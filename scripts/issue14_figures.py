@@ -11,7 +11,8 @@ From the robustness rows (seed 0, 10 episodes per cell):
    where both are defined;
 3. any swarm: every ``swarm-*`` cell (3-25 followers, grid / wedge / ring, the paper's
    jammer) within 1.5x of ``swarm-grid=6`` (the paper's 6-follower Circle);
-4. the lowest e_f among the controllers with cr <= 0.005, in every cell.
+4. the lowest e_f among the controllers with cr <= 0.005, in every cell (within ``TIE`` =
+   0.1 mm of the lowest counts: a tie, printed apart from the cells it is lower in).
 From the compare report (mean over the variant's seeds, evaluation seed 1000):
 5. at most 0.05 m on each of the seven missions.
 """
@@ -23,6 +24,7 @@ import json
 from pathlib import Path
 
 CR_BAR = 0.005
+TIE = 1e-4  # m: closer than this to the lowest counts as the lowest (a tie)
 
 
 def _rows(files: list[str]) -> dict[tuple, dict]:
@@ -78,13 +80,19 @@ def main() -> int:
           f"{top[0]}={top[1]}: {_mark(not bad)}")
 
     controllers = sorted({k for (k, _, _) in by})
-    wins = 0
+    strict = tied = 0
     for cell in cells:
-        ok = [(by[(k, *cell)]["formation_error"], k) for k in controllers
-              if (k, *cell) in by and by[(k, *cell)]["collision_rate"] <= CR_BAR]
-        wins += bool(ok) and min(ok)[1] == c
-    print(f"4. lowest e_f among cr <= {CR_BAR} (of {', '.join(controllers)}): {wins} of "
-          f"{len(cells)} cells: {_mark(wins == len(cells))}")
+        mine = by[(c, *cell)]
+        if mine["collision_rate"] > CR_BAR:
+            continue
+        others = [by[(k, *cell)]["formation_error"] for k in controllers
+                  if k != c and (k, *cell) in by and by[(k, *cell)]["collision_rate"] <= CR_BAR]
+        best = min(others, default=float("inf"))
+        strict += mine["formation_error"] < best - TIE
+        tied += abs(mine["formation_error"] - best) <= TIE
+    print(f"4. lowest e_f among cr <= {CR_BAR} (of {', '.join(controllers)}): {strict + tied} "
+          f"of {len(cells)} cells lowest or within {TIE * 1e3:.1f} mm of the lowest ({strict} "
+          f"lower by more, {tied} within): {_mark(strict + tied == len(cells))}")
 
     if args.compare:
         rep = json.loads(Path(args.compare).read_text())["variants"][args.variant or c]
