@@ -202,7 +202,8 @@ def select_nearest(
             candidates' (distance, id) pairs, unrolled into elementwise ``where`` calls on
             ``[B, F]`` tensors: no sort call and no data-dependent branch, so
             ``torch.compile`` fuses it into one loop over the followers. The fastest
-            compiled on a CPU (``benchmarks/select_nearest.py``).
+            compiled on a CPU (``benchmarks/select_nearest.py``); run eagerly, the unrolled
+            comparators are one small kernel each, so the eager step keeps ``"sort"``.
 
     Returns:
         ``near_idx`` ``[B, F, n_max]`` int64 agent ids, each in ``[0, N)`` (arbitrary where
