@@ -416,3 +416,94 @@ def test_relay_sensed_is_relay_reference_with_noise_and_delay():
     b = run_episodes(scen, CLASSICAL["relay-reference"](scen), "r", 2, seed=3).summary()
     assert a["formation_error"] == pytest.approx(b["formation_error"], abs=1e-5)
     assert a["spoof_detection"]["false_alarm_rate"] == 0.0
+
+
+def _with_delays(name: str, sensing: int, actuation: int):  # noqa: ANN202
+    from resform.simulation.scenario import _to_dict, validate_scenario_dict
+
+    raw = _to_dict(load_scenario(name))
+    raw["sensing"] = {"delay": sensing}
+    raw["actuation"] = {"delay": actuation}
+    return validate_scenario_dict(raw, name=f"{name}-delayed")
+
+
+def test_predict_ahead_is_the_point_mass_and_the_turning_leader():
+    """Known answer: measurements 5 steps old and commands acting 2 steps late. From a
+    measurement and the last 7 commands, the prediction is the follower's true velocity
+    at the step the next command acts (the point mass's velocity loop, exactly) and its
+    true position relative to a leader on its circle (the constant turn, to 1e-4 m)."""
+    from resform.control.laws import predict_ahead
+    from resform.simulation import memory
+
+    D, K = 5, 2
+    scen = _with_delays("circle-no-attack", D, K)
+    sim = Simulator(scen, seed=0)
+    out = sim.reset(3)
+    gen = torch.Generator().manual_seed(0)
+    sent = []  # velocity commands, oldest first
+    for _ in range(300):  # the leader is on its circle by then
+        act = torch.rand(3, scen.n_followers, 4, generator=gen) * 2.4 - 1.2  # some clip
+        sent.append(act[..., :3].clamp(-1, 1) * scen.dynamics.v_max)
+        out = sim.step(out.state, act)
+    mem = memory.update(None, out.meas, scen.dt)  # linked: the sample D steps old
+    pred, v = predict_ahead(mem, out.meas.ego_vel, sent[-(D + K):], scen.dynamics.tau,
+                            scen.dynamics.accel_max, scen.dt)
+    for _ in range(K):  # the commands already queued act; the new ones come after
+        out = sim.step(out.state, torch.zeros(3, scen.n_followers, 4))
+    pos, vel = out.state.pos, out.state.vel
+    torch.testing.assert_close(v, vel[:, 1:], atol=1e-5, rtol=0)
+    torch.testing.assert_close(pred.rel, pos[:, 1:] - pos[:, :1], atol=1e-4, rtol=0)
+    torch.testing.assert_close(pred.vel, vel[:, :1].expand_as(v), atol=1e-3, rtol=0)
+    assert (mem.rel - (pos[:, 1:] - pos[:, :1])).norm(dim=-1).min() > 0.01  # stale alone
+    same, v0 = predict_ahead(mem, out.meas.ego_vel, [], 0.1, 8.0, scen.dt)
+    assert same is mem and v0 is out.meas.ego_vel  # no delay: nothing predicted
+
+
+def test_relay_ahead_removes_most_of_a_delay_and_is_relay_sensed_without_one():
+    """The Smith predictor on the paper's Circle with a 0.1 s measurement delay: below a
+    third of ``relay-sensed``'s error there. With neither delay its commands are
+    ``relay-sensed``'s, step for step (the jammer on F2 included)."""
+    delayed = _with_delays("circle-no-attack", 5, 0)
+    ahead = run_episodes(delayed, CLASSICAL["relay-ahead"](delayed), "a", 2, seed=1)
+    plain = run_episodes(delayed, CLASSICAL["relay-sensed"](delayed), "s", 2, seed=1)
+    assert ahead.summary()["formation_error"] < plain.summary()["formation_error"] / 3
+    assert ahead.summary()["collision_rate"] == 0.0
+    scen = load_scenario("circle")
+    a, b = CLASSICAL["relay-ahead"](scen), CLASSICAL["relay-sensed"](scen)
+    sim = Simulator(scen, seed=2)
+    out = sim.reset(2)
+    for _ in range(200):
+        act = a(out.meas)
+        torch.testing.assert_close(act, b(out.meas), atol=0, rtol=0)
+        torch.testing.assert_close(a.suspected, b.suspected)
+        out = sim.step(out.state, act)
+
+
+def test_relay_ahead_runs_on_numpy_and_refuses_misuse():
+    """The flight runtime's NumPy law gives the torch law's commands; a law that does not
+    predict takes no ``ahead_steps``, and a predicting one has no acceleration alone."""
+    import numpy as np
+
+    from resform.control.laws import MemoryLaw
+
+    scen = _with_delays("circle", 2, 1)
+    sim = Simulator(scen, seed=0)
+    out = sim.reset(2)
+    lt = MemoryLaw("relay-ahead", 0.1, scen.dt, ahead_steps=3, v_max=3.0, accel_max=8.0)
+    ln = MemoryLaw("relay-ahead", 0.1, scen.dt, ahead_steps=3, v_max=3.0, accel_max=8.0)
+    as_np = lambda t: t._replace(**{k: v.numpy() for k, v in t._asdict().items()  # noqa: E731
+                                    if isinstance(v, torch.Tensor)})
+    for _ in range(60):
+        ct = lt.velocity_command(out.meas)
+        cn = ln.velocity_command(as_np(out.meas))
+        assert isinstance(cn, np.ndarray)
+        np.testing.assert_allclose(cn, ct.numpy(), atol=1e-4)
+        act = torch.zeros(2, scen.n_followers, 4)
+        act[..., :3] = (ct / 3.0).clamp(-1, 1)
+        out = sim.step(out.state, act)
+    with pytest.raises(ValueError, match="relay-sensed: ahead_steps must be 0"):
+        MemoryLaw("relay-sensed", 0.1, 0.02, ahead_steps=2)
+    with pytest.raises(ValueError, match="relay-ahead: ahead_steps must be 0 or more"):
+        MemoryLaw("relay-ahead", 0.1, 0.02, ahead_steps=-1)
+    with pytest.raises(RuntimeError, match="call velocity_command"):
+        lt.acceleration(out.meas)

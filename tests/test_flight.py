@@ -273,6 +273,7 @@ def test_paper_flight_config() -> None:
     (lambda r: r["leader"]["trajectory"].update(period=-1.0), "leader.trajectory.period"),
     (lambda r: r["rates"].update(control_hz=1.0), "rates.control_hz"),
     (lambda r: r["control"].update(law_tau=0.0), "control.law_tau"),
+    (lambda r: r["control"].update(law_latency=-0.1), "control.law_latency"),
     (lambda r: r["mocap"].update(kind="vicon"), "mocap.kind"),
     (lambda r: r["mocap"].update(axes="xup"), "mocap.axes"),
     (lambda r: r["policy"].update(velocity="radar"), "policy.velocity"),
@@ -443,6 +444,52 @@ def test_flight_flies_relay_sensed_on_chains_as_relay_reference() -> None:
     sensed = load_flight_policy(_law_flight_config("relay-sensed").with_(comm_range=1.2))
     got = [np.asarray(sensed.law.velocity_command(m))[0] for m in seen]
     np.testing.assert_allclose(np.stack(got), np.stack(want), atol=1e-5)
+
+
+def test_flight_flies_relay_ahead_with_control_law_latency() -> None:
+    """``policy.source = "relay-ahead"`` predicts ``control.law_latency`` ahead, rounded
+    to ticks (60 ms at 50 Hz: 3), with the simulator's law on the same measurements; with
+    no latency it commands what ``relay-sensed`` commands; other laws ignore it."""
+    from dataclasses import replace
+
+    from resform.control.laws import MemoryLaw
+    from resform.deployment.policy import load_flight_policy
+
+    def config(law: str, latency: float):  # noqa: ANN202
+        cfg = _law_flight_config(law)
+        return cfg.with_(control=replace(cfg.control, law_latency=latency))
+
+    assert load_flight_policy(config("relay-ahead", 0.06)).law.ahead_steps == 3
+    assert load_flight_policy(config("relay-sensed", 0.06)).law.ahead_steps == 0
+    cmds = {}
+    for law, latency in (("relay-ahead", 0.0), ("relay-sensed", 0.0), ("relay-ahead", 0.06)):
+        cfg = config(law, latency)
+        pol = load_flight_policy(cfg)
+        ctl = FormationController(cfg, pol)
+        seen, made = [], []
+        inner = pol.law.velocity_command
+        pol.law.velocity_command = lambda m, inner=inner, seen=seen, made=made: (
+            seen.append(m), made.append(np.asarray(inner(m))), made[-1])[2]
+        v1 = np.array([0.0, 0.3, 0.0])
+        pos = LEADER_START + np.array(cfg.offsets_all) + [0.0, 0.0, 1.0]
+        pos[2, 0] += 0.1
+        vel = np.tile(v1, (cfg.n_drones, 1))
+        ctl.att_targets[:] = False
+        pol.law.reset()
+        seen.clear(), made.clear()
+        out = []
+        for _ in range(10):
+            pos = pos + vel * 0.02
+            out.append(ctl.step(pos, vel, np.ones(cfg.n_drones, bool), pos[0], v1,
+                                np.zeros(3)).cmd)
+        cmds[(law, latency)] = np.stack(out)
+        if latency:  # the same law, fed the same measurements, commands the same
+            twin = MemoryLaw("relay-ahead", 0.1, 0.02, ahead_steps=3)
+            got = np.stack([np.asarray(twin.velocity_command(m)) for m in seen])
+            np.testing.assert_allclose(got, np.stack(made), atol=1e-9)
+    np.testing.assert_allclose(cmds[("relay-ahead", 0.0)], cmds[("relay-sensed", 0.0)],
+                               atol=1e-9)
+    assert np.abs(cmds[("relay-ahead", 0.06)] - cmds[("relay-sensed", 0.0)]).max() > 1e-4
 
 
 @pytest.mark.parametrize("law", ["displacement", "pred-displacement", "relay-displacement"])

@@ -276,6 +276,42 @@ class RelaySensedController(RelayReferenceController):
         return acc
 
 
+class RelayAheadController(RelaySensedController):
+    """``relay-sensed`` flown on the state it predicts for the step its command acts (ours,
+    issue 14's delays): a Smith predictor over the scenario's measurement delay plus its
+    command delay (``sensing.delay + actuation.delay`` steps), with the follower's own
+    velocity loop under the commands it gave and the leader's constant turn rate
+    (:func:`resform.control.laws.predict_ahead`). The memory, the relay and the spoofing
+    flags stay those of the measurement, as ``relay-sensed``'s. With neither delay it is
+    ``relay-sensed``, exactly. The prediction is the point mass's velocity loop: with the
+    rigid-body model it is approximate (its attitude lag is not in it), and a command rate
+    limit (``actuation.rate_limit``) is not modelled.
+    """
+
+    name = "relay-ahead"
+
+    def __init__(self, scenario: Scenario, kp: float | None = None,
+                 kv: float | None = None) -> None:
+        super().__init__(scenario, kp, kv)
+        self.law = laws.MemoryLaw(self.name, self.tau, self.dt, kp=self.kp, kv=self.kv,
+                                  ahead_steps=scenario.sensing.delay + scenario.actuation.delay,
+                                  v_max=self.v_max, accel_max=scenario.dynamics.accel_max)
+
+    def acceleration(self, meas: Measurements) -> torch.Tensor:
+        """Not defined alone: the command is for the predicted own velocity, not the
+        measured one (``__call__`` flies it)."""
+        raise NotImplementedError("relay-ahead's command needs the predicted velocity: "
+                                  "call the controller")
+
+    def __call__(self, meas: Measurements, obs: PolicyObservation | None = None) -> torch.Tensor:
+        v_cmd = self.law.velocity_command(meas)
+        self.suspected = memory.contradicted(self.law.memory, meas, self.threshold)
+        act = torch.zeros(*v_cmd.shape[:-1], ACTION_DIM, dtype=v_cmd.dtype,
+                          device=v_cmd.device)
+        act[..., :3] = (v_cmd / self.v_max).clamp(-1.0, 1.0)
+        return act
+
+
 CLASSICAL = {
     "displacement": DisplacementController,
     "distance": DistanceController,
@@ -285,4 +321,5 @@ CLASSICAL = {
     "relay-displacement": RelayDisplacementController,
     "relay-reference": RelayReferenceController,
     "relay-sensed": RelaySensedController,
+    "relay-ahead": RelayAheadController,
 }

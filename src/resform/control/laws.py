@@ -15,14 +15,17 @@ v_1 + tau a_1 - e_i / (4 tau)``, which no longer depends on the follower's own v
 :class:`MemoryLaw` is one of :data:`LAWS` with its per-follower memory: ``displacement``
 (no memory, the blanked link data while jammed), ``pred-displacement`` (dead-reckoned
 memory), ``relay-displacement`` (memory plus estimates relayed by neighbours),
-``relay-reference`` (the relay with critically damped gains) and ``relay-sensed``
-(``relay-reference`` whose relay trusts a range-sensed leader over the link: spoofing).
+``relay-reference`` (the relay with critically damped gains), ``relay-sensed``
+(``relay-reference`` whose relay trusts a range-sensed leader over the link: spoofing)
+and ``relay-ahead`` (``relay-sensed`` flown on the state it predicts for the step its
+command acts, through a measurement and a command delay: :func:`predict_ahead`).
 
 Shapes: B environments (1 in flight), F followers; every array ``[B, F, 3]``.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -70,16 +73,59 @@ def acceleration_on_memory(meas: Measurements, mem: memory.LeaderMemory, kp: flo
     return xp.where(use_link, displacement_acceleration(meas, kp, kv), law)
 
 
+def _clip_norm(x: Array, limit: float) -> Array:
+    xp = array_namespace(x)
+    n = xp.linalg.vector_norm(x, axis=-1, keepdims=True)
+    return x * xp.clip(limit / xp.clip(n, min=1e-12), max=1.0)
+
+
+def predict_ahead(mem: memory.LeaderMemory, ego_vel: Array, commands: list[Array],
+                  tau: float, accel_max: float, dt: float) -> tuple[memory.LeaderMemory, Array]:
+    """The leader estimate and the follower's own velocity ``len(commands)`` steps after
+    the measurement they come from (a Smith predictor, ours, issue 14's delays).
+
+    A measurement ``D`` steps old and a command that acts ``K`` steps after it is given
+    leave ``H = D + K`` steps between what the law sees and when its command acts. Over
+    them the follower's own velocity follows its velocity loop under the commands it gave
+    (known exactly: ``commands``, the last ``H`` velocity commands, oldest first), as the
+    simulator's point mass does: ``v <- v + clip_|.|((u - v) / tau, accel_max) dt``. The
+    leader turns at the estimate's turn rate (``mem.vel`` and ``mem.acc`` rotated by
+    ``omega dt`` per step, the constant-turn-rate model of :mod:`resform.simulation.memory`),
+    and the relative position integrates both, semi-implicitly like the simulator:
+    ``r <- r + (v_i - v_1) dt``. With no command (``H = 0``) it returns its inputs.
+
+    Shapes: ``mem`` fields and ``ego_vel`` ``[B, F, 3]``; each command ``[B, F, 3]``.
+    Returns the predicted memory (``rel``, ``vel``, ``acc`` moved; ``ego_vel`` the
+    predicted own velocity) and that velocity.
+    """
+    if not commands:
+        return mem, ego_vel
+    xp = array_namespace(ego_vel)
+    w = mem.omega
+    rate = xp.linalg.vector_norm(w, axis=-1, keepdims=True)
+    k = w / xp.clip(rate, min=1e-9)
+    c, s = xp.cos(rate * dt), xp.sin(rate * dt)
+    rel, vel, acc, v = mem.rel, mem.vel, mem.acc, ego_vel
+    for u in commands:
+        v = v + _clip_norm((u - v) / tau, accel_max) * dt
+        vel = vel * c + memory.cross(k, vel) * s  # omega is normal to v_1 (Rodrigues)
+        acc = acc * c + memory.cross(k, acc) * s
+        rel = rel + (v - vel) * dt
+    return mem._replace(rel=rel, vel=vel, acc=acc, ego_vel=v), v
+
+
 @dataclass(frozen=True)
 class LawSpec:
     """One learning-free law: its memory (``None``, ``"own"`` or ``"relay"``, as
     :data:`resform.simulation.memory.MEMORY_SOURCES`), whether its gains are the
     critically damped ones (else the paper's), and what its relay trusts first
-    (:data:`resform.simulation.memory.TRUSTS`)."""
+    (:data:`resform.simulation.memory.TRUSTS`); ``ahead``: whether it flies on the state
+    predicted for the step its command acts (:func:`predict_ahead`)."""
 
     memory: str | None
     critical: bool = False
     trust: str = "link"
+    ahead: bool = False
 
 
 #: The laws :class:`MemoryLaw` runs (``resform fly`` with ``policy.source`` one of them).
@@ -89,6 +135,7 @@ LAWS: dict[str, LawSpec] = {
     "relay-displacement": LawSpec("relay"),
     "relay-reference": LawSpec("relay", critical=True),
     "relay-sensed": LawSpec("relay", critical=True, trust="sensed"),
+    "relay-ahead": LawSpec("relay", critical=True, trust="sensed", ahead=True),
 }
 
 
@@ -99,10 +146,18 @@ class MemoryLaw:
     into a velocity command and sets the critically damped gains; ``dt``: the control
     period (s), over which the memory is dead-reckoned per call. ``kp``/``kv`` override the
     gains. :meth:`reset` forgets the memory (a new batch of episodes, a new flight).
+
+    A law with ``spec.ahead`` predicts ``ahead_steps`` steps (the measurement delay plus the
+    command delay, in control steps) past each measurement (:func:`predict_ahead`), with
+    the commands it gave, each limited to ``v_max`` per axis as the drones limit them, and
+    the velocity loop's ``accel_max``; it needs :meth:`velocity_command` (its own
+    velocity is the predicted one, not the measured). ``ahead_steps = 0``: the law
+    without prediction, exactly.
     """
 
     def __init__(self, name: str, tau: float, dt: float, kp: float | None = None,
-                 kv: float | None = None) -> None:
+                 kv: float | None = None, ahead_steps: int = 0,
+                 v_max: float = math.inf, accel_max: float = math.inf) -> None:
         if name not in LAWS:
             raise ValueError(f"unknown law {name!r} (known: {', '.join(LAWS)})")
         if not tau > 0 or not dt > 0:
@@ -112,24 +167,54 @@ class MemoryLaw:
         kp0, kv0 = critical_gains(self.tau) if self.spec.critical else (KP, KV)
         self.kp = kp0 if kp is None else float(kp)
         self.kv = kv0 if kv is None else float(kv)
+        if ahead_steps < 0 or (ahead_steps and not self.spec.ahead):
+            raise ValueError(f"law {name}: ahead_steps must be 0"
+                             f"{' or more' if self.spec.ahead else ''}, not {ahead_steps!r}")
+        self.ahead_steps, self.v_max, self.accel_max = int(ahead_steps), v_max, accel_max
         self.memory: memory.LeaderMemory | None = None
+        self.commands: list[Array] = []  # the last ahead_steps commands, oldest first
 
     def reset(self) -> None:
         self.memory = None
+        self.commands = []
 
-    def acceleration(self, meas: Measurements) -> Array:
-        """Desired acceleration ``[B, F, 3]`` (m/s^2); updates the memory by one ``dt``."""
+    def _law(self, meas: Measurements) -> tuple[Array, Array]:
+        """``(a_i, v_i)``: the desired acceleration and the own velocity it is for."""
         if self.spec.memory is None:
-            return displacement_acceleration(meas, self.kp, self.kv)
+            return displacement_acceleration(meas, self.kp, self.kv), meas.ego_vel
         mem = memory.update(self.memory, meas, self.dt)
         acc = None
         if self.spec.memory == "relay":
             mem = memory.relay(mem, meas, trust=self.spec.trust)
             acc = mem.acc
         self.memory = mem
+        ego = meas.ego_vel
+        if self.ahead_steps:
+            if len(self.commands) != self.ahead_steps or \
+                    self.commands[0].shape != ego.shape:  # a new flight or batch
+                xp = array_namespace(ego)
+                self.commands = [xp.zeros_like(ego) for _ in range(self.ahead_steps)]
+            mem, ego = predict_ahead(mem, ego, self.commands, self.tau, self.accel_max,
+                                     self.dt)
+            acc = mem.acc
+            meas = meas._replace(ego_vel=ego)
         return acceleration_on_memory(meas, mem, self.kp, self.kv, acc,
-                                      linked_on_link=self.spec.trust == "link")
+                                      linked_on_link=self.spec.trust == "link"), ego
+
+    def acceleration(self, meas: Measurements) -> Array:
+        """Desired acceleration ``[B, F, 3]`` (m/s^2); updates the memory by one ``dt``.
+        Not for a law that predicts ahead (its command needs the predicted velocity)."""
+        if self.ahead_steps:
+            raise RuntimeError(f"law {self.name} predicts {self.ahead_steps} steps ahead: "
+                               "call velocity_command")
+        return self._law(meas)[0]
 
     def velocity_command(self, meas: Measurements) -> Array:
-        """``v_i + tau a_i`` ``[B, F, 3]`` (m/s, not limited)."""
-        return meas.ego_vel + self.tau * self.acceleration(meas)
+        """``v_i + tau a_i`` ``[B, F, 3]`` (m/s, not limited; a law that predicts ahead
+        remembers it limited to ``v_max`` per axis, as the drones will fly it)."""
+        a, ego = self._law(meas)
+        cmd = ego + self.tau * a
+        if self.ahead_steps:
+            xp = array_namespace(cmd)
+            self.commands = [*self.commands[1:], xp.clip(cmd, min=-self.v_max, max=self.v_max)]
+        return cmd

@@ -140,7 +140,10 @@ class ControlConfig:
     -yaw_kp wrap(yaw - yaw_hold)`` and the velocity estimate's low-pass time constant.
     ``law_tau``: the drones' velocity-loop time constant (s) a learning-free law assumes
     (``policy.source`` a law), and the law constant of an ONNX policy with a ``law`` input
-    (trained with ``law_per_scenario``); 0.1 s is the simulator's point mass."""
+    (trained with ``law_per_scenario``); 0.1 s is the simulator's point mass.
+    ``law_latency``: the time (s) from a motion-capture frame to the drones acting on the
+    command made from it; ``relay-ahead`` predicts that far ahead (rounded to control
+    ticks, :func:`resform.control.laws.predict_ahead`), every other policy ignores it."""
 
     control_hz: float = 30.0
     leader_kp: float = 1.5
@@ -148,6 +151,7 @@ class ControlConfig:
     yaw_kp: float = 1.0
     velocity_filter_tau: float = 0.05
     law_tau: float = 0.1
+    law_latency: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -287,6 +291,7 @@ class _Control(Table):
     yaw_kp: Annotated[schema.NonNegative, Field(le=20.0)] = UNSET
     velocity_filter_tau: Annotated[schema.NonNegative, Field(le=1.0)] = UNSET
     law_tau: Annotated[schema.Positive, Field(le=2.0)] = UNSET
+    law_latency: Annotated[schema.NonNegative, Field(le=1.0)] = UNSET
 
 
 class _Limits(Table):

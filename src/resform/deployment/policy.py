@@ -142,6 +142,8 @@ class LawPolicy:
     a relay takes the neighbours' estimates); ``hold_ticks`` does not apply.
 
     ``tau``: the drones' velocity-loop time constant the law assumes (``control.law_tau``);
+    ``ahead_steps``: the ticks ``relay-ahead`` predicts (``control.law_latency``), its
+    remembered commands unlimited (the runtime's own limits rarely bind in formation);
     ``n_max``: the neighbours sensed (the simulator's default buffer).
     """
 
@@ -150,13 +152,14 @@ class LawPolicy:
     leader_acc = False
     self_dim = 10
 
-    def __init__(self, name: str, tau: float, dt: float) -> None:
-        self.law = MemoryLaw(name, tau, dt)
+    def __init__(self, name: str, tau: float, dt: float, ahead_steps: int = 0) -> None:
+        self.law = MemoryLaw(name, tau, dt, ahead_steps=ahead_steps)
         self.name = name
         self.path = Path(name)
         self.metadata: dict[str, str] = {
             "law": name, "tau": repr(self.law.tau), "kp": repr(self.law.kp),
-            "kv": repr(self.law.kv), "memory_source": self.law.spec.memory or "none"}
+            "kv": repr(self.law.kv), "memory_source": self.law.spec.memory or "none",
+            "ahead_steps": str(self.law.ahead_steps)}
 
     def reset(self) -> None:
         self.law.reset()
@@ -168,9 +171,13 @@ class LawPolicy:
 
 def load_flight_policy(cfg: FlightConfig) -> OnnxPolicy | LawPolicy:
     """The policy a flight config names: a law of :data:`~resform.control.laws.LAWS`
-    (``control.law_tau``, ticked at ``control.control_hz``) or an ONNX policy
+    (``control.law_tau``, ticked at ``control.control_hz``; ``relay-ahead`` predicts
+    ``control.law_latency`` ahead) or an ONNX policy
     (:func:`resolve_policy_onnx`; a ``law`` input, too, takes ``control.law_tau``)."""
     if cfg.policy.source in LAWS:
-        return LawPolicy(cfg.policy.source, cfg.control.law_tau, 1.0 / cfg.control.control_hz)
+        ahead = round(cfg.control.law_latency * cfg.control.control_hz) \
+            if LAWS[cfg.policy.source].ahead else 0
+        return LawPolicy(cfg.policy.source, cfg.control.law_tau, 1.0 / cfg.control.control_hz,
+                         ahead_steps=ahead)
     return OnnxPolicy(resolve_policy_onnx(cfg.policy.source, cfg.policy.onnx_cache),
                       law_tau=cfg.control.law_tau)

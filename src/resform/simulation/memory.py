@@ -73,7 +73,8 @@ class LeaderMemory(NamedTuple):
     acc: Array
 
 
-def _cross(a: Array, b: Array) -> Array:
+def cross(a: Array, b: Array) -> Array:
+    """``a x b`` over the last axis (array API; ``[..., 3]``)."""
     xp = array_namespace(a)
     a0, a1, a2 = a[..., 0:1], a[..., 1:2], a[..., 2:3]
     b0, b1, b2 = b[..., 0:1], b[..., 1:2], b[..., 2:3]
@@ -85,12 +86,12 @@ def turn_rate(vel: Array, acc: Array) -> Array:
     xp = array_namespace(vel)
     v2 = xp.sum(vel * vel, axis=-1, keepdims=True)
     floor = MIN_TURN_SPEED ** 2
-    return xp.where(v2 > floor, _cross(vel, acc) / xp.clip(v2, min=floor), xp.zeros_like(vel))
+    return xp.where(v2 > floor, cross(vel, acc) / xp.clip(v2, min=floor), xp.zeros_like(vel))
 
 
 def centripetal(mem: LeaderMemory) -> Array:
     """The remembered leader acceleration ``omega x v_1`` ``[B, F, 3]``."""
-    return _cross(mem.omega, mem.vel)
+    return cross(mem.omega, mem.vel)
 
 
 def empty(meas: Measurements) -> LeaderMemory:
@@ -109,7 +110,7 @@ def _propagate(mem: LeaderMemory, ego_vel: Array, dt: float) -> tuple[Array, Arr
     k = w / xp.clip(rate, min=1e-9)
     th = rate * dt
     v = mem.vel  # omega is normal to v, so Rodrigues loses its k (k . v) term
-    v_new = v * xp.cos(th) + _cross(k, v) * xp.sin(th)
+    v_new = v * xp.cos(th) + cross(k, v) * xp.sin(th)
     rel = mem.rel + 0.5 * ((ego_vel + mem.ego_vel) - (v + v_new)) * dt
     return rel, v_new
 
