@@ -101,11 +101,12 @@ class AttackerConfig:
 class PolicyConfig:
     """``source``: a shipped policy name (gat | gat-dr | ...), a policy or run directory, an
     ``.onnx`` file, or a learning-free law of :data:`resform.control.laws.LAWS`
-    (``relay-sensed`` | ``relay-reference`` | ``relay-displacement`` | ``pred-displacement`` |
-    ``displacement``). ``velocity``: what the observation's velocities are, ``"mocap"``
-    (filtered finite differences of the poses) or ``"command"`` (the last world velocity
-    command, as the paper's real flight did). ``hold_ticks``: run the policy every k-th
-    tick and hold its action in between (1: every tick)."""
+    (``relay-ahead`` | ``relay-sensed`` | ``relay-reference`` | ``relay-displacement`` |
+    ``pred-displacement`` | ``displacement``). ``velocity``: what the observation's
+    velocities are, ``"mocap"`` (filtered finite differences of the poses) or
+    ``"command"`` (the last world velocity command, as the paper's real flight did).
+    ``hold_ticks``: run the policy every k-th tick and hold its action in between (1:
+    every tick)."""
 
     source: str = "gat"
     dual_mode: bool = True
