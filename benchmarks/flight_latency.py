@@ -16,7 +16,10 @@ the share of the observation code and of onnxruntime (timed in isolation on the 
 inputs).
 
     python benchmarks/flight_latency.py [--ticks 5000] [--policy gat|PATH.onnx|relay-reference]
-                                         [--json FILE]
+                                         [--law-latency S] [--json FILE]
+
+``--law-latency``: ``control.law_latency`` (s) for ``--policy relay-ahead``, which then
+predicts that many control ticks ahead (``resform.control.laws.predict_ahead``).
 """
 
 from __future__ import annotations
@@ -47,6 +50,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="shipped name, policy/run directory, .onnx or a learning-free law "
                          "(relay-reference, ...; default: gat if shipped, else a linear "
                          "test policy)")
+    ap.add_argument("--law-latency", type=float, default=0.0,
+                    help="control.law_latency (s) for relay-ahead (default 0)")
     ap.add_argument("--json", help="write {p50_ms, p99_ms, ...} here")
     args = ap.parse_args(argv)
 
@@ -71,7 +76,9 @@ def main(argv: list[str] | None = None) -> int:
         source = "linear test policy"
     cfg = load_flight_config("paper_flight")
     if source in LAWS:  # a learning-free law (resform.control.laws), no ONNX
-        policy = LawPolicy(source, cfg.control.law_tau, 1.0 / cfg.control.control_hz)
+        ahead = round(args.law_latency * cfg.control.control_hz) if LAWS[source].ahead else 0
+        policy = LawPolicy(source, cfg.control.law_tau, 1.0 / cfg.control.control_hz,
+                           ahead_steps=ahead)
     else:
         policy = OnnxPolicy(onnx_path if source == "linear test policy"
                             else resolve_policy_onnx(source), threads=1,
