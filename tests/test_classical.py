@@ -507,3 +507,18 @@ def test_relay_ahead_runs_on_numpy_and_refuses_misuse():
         MemoryLaw("relay-ahead", 0.1, 0.02, ahead_steps=-1)
     with pytest.raises(RuntimeError, match="call velocity_command"):
         lt.acceleration(out.meas)
+
+
+def test_relay_ahead_acceleration_is_what_its_command_asks():
+    """``acceleration`` is the velocity loop's acceleration its command asks from the
+    measured velocity: through the base class's ``v_i + tau a`` it gives the same action."""
+    scen = _with_delays("circle", 3, 1)
+    a, b = CLASSICAL["relay-ahead"](scen), CLASSICAL["relay-ahead"](scen)
+    sim = Simulator(scen, seed=0)
+    out = sim.reset(2)
+    for _ in range(20):
+        act = a(out.meas)
+        acc = b.acceleration(out.meas)
+        want = ((out.meas.ego_vel + b.tau * acc) / b.v_max).clamp(-1, 1)
+        torch.testing.assert_close(act[..., :3], want, atol=1e-6, rtol=0)
+        out = sim.step(out.state, act)

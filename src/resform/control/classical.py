@@ -297,15 +297,19 @@ class RelayAheadController(RelaySensedController):
                                   ahead_steps=scenario.sensing.delay + scenario.actuation.delay,
                                   v_max=self.v_max, accel_max=scenario.dynamics.accel_max)
 
-    def acceleration(self, meas: Measurements) -> torch.Tensor:
-        """Not defined alone: the command is for the predicted own velocity, not the
-        measured one (``__call__`` flies it)."""
-        raise NotImplementedError("relay-ahead's command needs the predicted velocity: "
-                                  "call the controller")
-
-    def __call__(self, meas: Measurements, obs: PolicyObservation | None = None) -> torch.Tensor:
+    def _command(self, meas: Measurements) -> torch.Tensor:
         v_cmd = self.law.velocity_command(meas)
         self.suspected = memory.contradicted(self.law.memory, meas, self.threshold)
+        return v_cmd
+
+    def acceleration(self, meas: Measurements) -> torch.Tensor:
+        """The acceleration its command asks of the velocity loop from the measured
+        velocity, ``(v_cmd - v_i) / tau`` (the law acts on the predicted velocity, so this
+        is not the law's own acceleration); one step of the memory, as every call."""
+        return (self._command(meas) - meas.ego_vel) / self.tau
+
+    def __call__(self, meas: Measurements, obs: PolicyObservation | None = None) -> torch.Tensor:
+        v_cmd = self._command(meas)  # as given, not rebuilt from the acceleration
         act = torch.zeros(*v_cmd.shape[:-1], ACTION_DIM, dtype=v_cmd.dtype,
                           device=v_cmd.device)
         act[..., :3] = (v_cmd / self.v_max).clamp(-1.0, 1.0)
