@@ -57,9 +57,33 @@ def test_every_cell_is_a_valid_scenario_and_changes_what_its_axis_names():
     assert by["dynamics", "point-mass"].offsets == base.offsets
     assert by["dynamics", "point-mass"].attackers == base.attackers
     quick = rb.build_cells(quick=True)
-    # every axis has a CI value but messages-cut (which would change the comparison's cells)
-    assert {c.axis for c in quick} == set(rb.AXIS_NAMES) - {"messages-cut"}
+    # every axis has a CI value but messages-cut and neighbour-edge (which would change the
+    # comparison's cells)
+    assert {c.axis for c in quick} == set(rb.AXIS_NAMES) - {"messages-cut", "neighbour-edge"}
     assert all(c.scenario["episode_steps"] == rb.QUICK_STEPS for c in quick)
+
+
+def test_neighbour_edge_puts_f2s_one_neighbour_at_the_spacing_and_paper_flight_is_the_rigs():
+    """F2's only slot within d_c is F3's, at the axis's value; ``paper-flight`` is the
+    shipped flight config's geometry (formation, d_c, path, jammer)."""
+    from resform.deployment.flight_config import load_flight_config
+
+    cells = {(c.axis, c.value): validate_scenario_dict(c.scenario)
+             for c in rb.build_cells(["neighbour-edge", "combined"])}
+    for s in (0.5, 0.7, 0.8, 0.9):
+        sc = cells["neighbour-edge", s]
+        slots = np.vstack([np.zeros(3), np.asarray(sc.offsets)])  # leader first
+        d = np.linalg.norm(slots - slots[1], axis=1)
+        near = [k for k in range(len(slots)) if k != 1 and d[k] <= sc.comm_range + 1e-9]
+        assert near == ([2] if s <= sc.comm_range else []), (s, d)
+        assert d[2] == pytest.approx(s) and sc.trajectories[0].type == "line_y"
+        assert sc.attackers[0].targets == (0,)
+    sc, cfg = cells["combined", "paper-flight"], load_flight_config("paper_flight_fake")
+    assert np.allclose(sc.offsets, cfg.offsets) and sc.comm_range == cfg.comm_range
+    assert np.allclose(sc.attackers[0].position, cfg.attackers[0].position)
+    assert sc.attackers[0].range == cfg.attackers[0].range
+    assert sc.trajectories[0].params["length"] == cfg.trajectory.params["length"]
+    assert sc.trajectories[0].params["period"] == cfg.trajectory.params["period"]
 
 
 def test_a_bad_axis_is_refused_and_a_bad_cell_names_its_field():
@@ -135,7 +159,7 @@ def test_cli_quick_writes_the_report(tmp_path):
     rows = json.loads((out / "robustness.json").read_text())
     controllers = {r["controller"] for r in rows}
     assert {"displacement", "distance", "angle"} <= controllers
-    assert {r["axis"] for r in rows} == set(rb.AXIS_NAMES) - {"messages-cut"}
+    assert {r["axis"] for r in rows} == set(rb.AXIS_NAMES) - {"messages-cut", "neighbour-edge"}
     for r in rows:
         assert set(r) >= {"controller", "axis", "value", "scenario", "formation_error",
                           "collision_rate", "attacked_fraction", "linked_error",

@@ -164,6 +164,34 @@ def _rate_limit(d: dict, limit: float) -> dict:
     return d
 
 
+def _neighbour_edge(d: dict, spacing: float) -> dict:
+    # The paper's Z-direction line (4 m along y in 8 s, reversing), its jammer on F2, the
+    # grid's columns ``spacing`` apart. F2's one possible neighbour is F3 at ``spacing``
+    # (F5 is 1 m behind it, the leader 1.1 m or more away; d_c = 0.8 m): below d_c a jammed
+    # F2 keeps a relay, above it F2 is blind, at d_c it keeps it only while it holds its
+    # slot to the millimetre (the paper's real flight, whose f3 sits exactly at d_c).
+    d["leader"]["trajectories"] = [{"type": "line_y", "length": 4.0, "period": 8.0}]
+    d["formation"] = {"offsets": [[-spacing, 1.0, 0.0], [0.0, 1.0, 0.0], [spacing, 1.0, 0.0],
+                                  [-spacing, 2.0, 0.0], [0.0, 2.0, 0.0], [spacing, 2.0, 0.0]]}
+    return d
+
+
+def _paper_flight(d: dict) -> dict:
+    # The paper's real flight (deployment/scenarios/paper_flight.toml) in simulation: its
+    # 4-follower formation (f2's only neighbour, f3, at exactly d_c), its 2 m line in 8 s,
+    # the jammer at the green box on f2, the fake Tello's slower velocity loop (tau 0.15 s)
+    # and 5 mm of motion-capture noise.
+    d.update(n_max=4, formation={"offsets": [[-0.8, 0.8, 0.0], [0.0, 0.8, 0.0],
+                                             [0.8, 0.8, 0.0], [0.0, 1.6, 0.0]]})
+    d["leader"].update(trajectories=[{"type": "line_y", "length": 2.0, "period": 8.0}],
+                       spawn={"kind": "ball", "center": [0.0, -1.5, 1.0], "radius": 0.0})
+    d["followers"] = {"spawn": {"kind": "ball", "radius": 0.05}}
+    _jammer(d).update(position=[-0.738, 2.915, 0.102], range=3.0, targets=[0])
+    d.setdefault("sensing", {})["position_noise"] = 0.005
+    d["dynamics"]["tau"] = 0.15
+    return d
+
+
 def _speed(d: dict, speed: float) -> dict:
     d["leader"]["trajectories"] = [{"type": "circle", "radius": 2.0, "omega": speed / 2.0}]
     return d
@@ -180,6 +208,7 @@ COMBINED = {
     "all-jammed+noise+delay": lambda d: _sensing_delay(_position_noise(_dos_all(d, 3.0), 0.02), 2),
     "moving+loss": lambda d: _loss(_moving(d, 0.5), 0.2),
     "spoof+jam": lambda d: _combine_spoof_and_jam(d),
+    "paper-flight": _paper_flight,
     "quadrotor+all-jammed+noise": lambda d: _position_noise(
         _dos_all(_dynamics(d, "quadrotor-tello"), 3.0), 0.02),
 }
@@ -208,6 +237,9 @@ AXES: tuple[Axis, ...] = (
     # when its reports were made; relay-displacement's tests fly this case
     Axis("messages-cut", "jammer range (m), jamming F2 and cutting its messages",
          (1.0, 2.0, 3.0, 4.0, 6.0), (), _messages_cut),
+    # no quick value either (the comparison's cells), added with the paper-flight case
+    Axis("neighbour-edge", "F2's one neighbour at this distance (m), d_c = 0.8, Z-direction line",
+         (0.5, 0.7, 0.8, 0.9), (), _neighbour_edge),
     Axis("moving", "moving jammer's angular speed (rad/s), range 2 m, all", (0.25, 0.5, 1.0),
          (1.0,), _moving),
     Axis("duty", "on fraction of a 2 s duty cycle, all in range", (0.25, 0.5, 0.75, 1.0),
