@@ -522,3 +522,106 @@ def test_relay_ahead_acceleration_is_what_its_command_asks():
         want = ((out.meas.ego_vel + b.tau * acc) / b.v_max).clamp(-1, 1)
         torch.testing.assert_close(act[..., :3], want, atol=1e-6, rtol=0)
         out = sim.step(out.state, act)
+
+
+def _keep_case(link_up: bool, gap: float, leader_seen: bool = False, known: bool = True):  # noqa: ANN202
+    """One follower on its slot (-0.8, 0.8, 0) with one follower neighbour ``gap`` m
+    straight along +x (and the leader in its buffer when ``leader_seen``)."""
+    from resform.simulation.memory import LeaderMemory
+    from resform.simulation.observation import Measurements
+
+    z = torch.zeros(1, 1, 3)
+    slot = torch.tensor([[-0.8, 0.8, 0.0]])
+    nbr_rel = torch.tensor([[[[gap, 0.0, 0.0], [0.8, -0.8, 0.0]]]])
+    meas = Measurements(ego_vel=z, link_up=torch.tensor([[link_up]]), leader_rel=z,
+                        leader_vel=z, leader_acc=z, nbr_rel=nbr_rel,
+                        nbr_vel=torch.zeros(1, 1, 2, 3), nbr_offset=torch.zeros(1, 1, 2, 3),
+                        nbr_mask=torch.tensor([[[True, leader_seen]]]),
+                        nbr_index=torch.tensor([[[2, 0]]]), offsets=slot)
+    mem = LeaderMemory(rel=slot[None].clone(), vel=z, omega=z, ego_vel=z,
+                       age=torch.zeros(1, 1), known=torch.tensor([[known]]), acc=z)
+    return meas, mem, slot
+
+
+def test_keep_neighbour_target_moves_the_slot_just_inside_the_range():
+    """Known answers: a jammed follower whose only neighbour sits 0.8 m away, on its slot,
+    flies 2 cm towards it (its target 0.78 m from the neighbour, on the same line); with
+    the neighbour 0.5 m away, or linked, or seeing the leader, or with no estimate, or
+    with no follower in range, its target is its slot."""
+    from resform.control.laws import KEEP_MARGIN, keep_neighbour_target
+
+    meas, mem, slot = _keep_case(link_up=False, gap=0.8)
+    target = keep_neighbour_target(meas, mem, 0.8 - KEEP_MARGIN)
+    torch.testing.assert_close(target, torch.tensor([[[-0.78, 0.8, 0.0]]]), atol=1e-6, rtol=0)
+    for case in (dict(link_up=False, gap=0.5), dict(link_up=True, gap=0.8),
+                 dict(link_up=False, gap=0.8, leader_seen=True),
+                 dict(link_up=False, gap=0.8, known=False)):
+        meas, mem, slot = _keep_case(**case)
+        torch.testing.assert_close(keep_neighbour_target(meas, mem, 0.78),
+                                   slot.expand(1, 1, 3), atol=0, rtol=0)
+    meas, mem, slot = _keep_case(link_up=False, gap=0.8)
+    meas = meas._replace(nbr_mask=torch.zeros(1, 1, 2, dtype=torch.bool))
+    torch.testing.assert_close(keep_neighbour_target(meas, mem, 0.78), slot.expand(1, 1, 3))
+
+
+def test_relay_keep_holds_a_follower_at_the_edge_and_is_relay_ahead_elsewhere():
+    """On the ``neighbour-edge=0.8`` cell (F2's one neighbour exactly at d_c, the leader
+    reversing on a line), ``relay-ahead`` loses F2 in some episodes (its memory carries a
+    braking leader's velocity into the jammer's sphere, where no sample reaches it) and
+    ``relay-keep`` holds it in all but one (measured, seed 0: ``relay-ahead`` loses it in 4
+    of 10, ``relay-keep`` in the one where F3 is just out of range when the jammer starts,
+    so there is no neighbour to keep). On the paper's Circle (F2's neighbour 0.5 m away)
+    its commands are ``relay-ahead``'s, step for step."""
+    from resform.evaluation.robustness import build_cells
+    from resform.simulation.scenario import validate_scenario_dict
+
+    edge = next(c for c in build_cells(["neighbour-edge"]) if c.value == 0.8)
+    scen = validate_scenario_dict(edge.scenario, name="edge")
+    keep = run_episodes(scen, CLASSICAL["relay-keep"](scen), "k", 10, seed=0)
+    ahead = run_episodes(scen, CLASSICAL["relay-ahead"](scen), "a", 10, seed=0)
+    f2_keep = keep.formation_error[:, :, 0].mean(axis=0)  # per episode
+    f2_ahead = ahead.formation_error[:, :, 0].mean(axis=0)
+    assert (f2_ahead > 1.0).sum() >= 3 and (f2_keep > 0.05).sum() <= 1, (f2_ahead, f2_keep)
+    assert f2_keep.mean() < f2_ahead.mean() / 3
+    assert keep.summary()["collision_rate"] == 0.0
+    scen = load_scenario("circle")
+    a, b = CLASSICAL["relay-keep"](scen), CLASSICAL["relay-ahead"](scen)
+    sim = Simulator(scen, seed=2)
+    out = sim.reset(2)
+    for _ in range(200):
+        act = a(out.meas)
+        torch.testing.assert_close(act, b(out.meas), atol=0, rtol=0)
+        out = sim.step(out.state, act)
+
+
+def test_relay_keep_runs_on_numpy_and_needs_the_sensing_range():
+    """The flight runtime's NumPy law gives the torch law's commands on the edge cell; a
+    keeping law without a finite ``comm_range`` is refused, naming it."""
+    import numpy as np
+
+    from resform.control.laws import MemoryLaw
+    from resform.evaluation.robustness import build_cells
+    from resform.simulation.scenario import validate_scenario_dict
+
+    edge = next(c for c in build_cells(["neighbour-edge"]) if c.value == 0.8)
+    scen = validate_scenario_dict(edge.scenario, name="edge")
+    sim = Simulator(scen, seed=0)
+    out = sim.reset(3)
+    lt = MemoryLaw("relay-keep", 0.1, scen.dt, comm_range=0.8)
+    ln = MemoryLaw("relay-keep", 0.1, scen.dt, comm_range=0.8)
+    as_np = lambda t: t._replace(**{k: v.numpy() for k, v in t._asdict().items()  # noqa: E731
+                                    if isinstance(v, torch.Tensor)})
+    moved = 0.0
+    plain = MemoryLaw("relay-sensed", 0.1, scen.dt)
+    for _ in range(400):
+        ct = lt.velocity_command(out.meas)
+        cn = ln.velocity_command(as_np(out.meas))
+        np.testing.assert_allclose(cn, ct.numpy(), atol=1e-4)
+        moved = max(moved, float((ct - plain.velocity_command(out.meas)).abs().max()))
+        act = torch.zeros(3, scen.n_followers, 4)
+        act[..., :3] = (ct / 3.0).clamp(-1, 1)
+        out = sim.step(out.state, act)
+    assert moved > 1e-3  # the keeping acted in these steps
+    for bad in (None, float("inf"), 0.01):
+        with pytest.raises(ValueError, match="relay-keep: comm_range"):
+            MemoryLaw("relay-keep", 0.1, 0.02, comm_range=bad)

@@ -460,6 +460,8 @@ def test_flight_flies_relay_ahead_with_control_law_latency() -> None:
         return cfg.with_(control=replace(cfg.control, law_latency=latency))
 
     assert load_flight_policy(config("relay-ahead", 0.06)).law.ahead_steps == 3
+    keep = load_flight_policy(config("relay-keep", 0.06)).law
+    assert keep.ahead_steps == 3 and keep.keep_range == pytest.approx(0.8 - 0.02)
     assert load_flight_policy(config("relay-sensed", 0.06)).law.ahead_steps == 0
     cmds = {}
     for law, latency in (("relay-ahead", 0.0), ("relay-sensed", 0.0), ("relay-ahead", 0.06)):
@@ -598,6 +600,30 @@ def test_nominal_paper_flight_with_relay_reference(rig_factory) -> None:
     assert log.header["policy"]["metadata"]["law"] == "relay-reference"
     assert att[:, 0].mean() > 0.1 and not att[:, 1:].any()
     assert (mean[1:] < 0.06).all() and (late[1:] < 0.08).all(), (mean, late)
+    assert res.overruns <= 0.05 * res.ticks
+
+
+def test_nominal_paper_flight_with_relay_keep(rig_factory) -> None:
+    """The same flight with the learning-free ``relay-keep`` (``relay-ahead`` whose jammed
+    follower keeps its nearest sensed neighbour inside ``d_c - 0.02`` m; no latency
+    given, so no prediction): the blind f2 that ``relay-reference`` loses keeps f3 in range
+    and so its relayed estimate.
+
+    Measured (2026-12-24, 3 flights): f2 mean 0.032 m, max 0.039-0.040 m after 2 s (jammed
+    51 % of the mission), where ``relay-reference`` lost it in the same sitting (0.25-1.77
+    m mean, 0.88-4.87 m max) and the shipped ``gat-dr`` holds it at 0.028-0.030 / 0.032-
+    0.039; the linked f3-f5 as ``relay-reference`` (0.023-0.028 mean). Bounds as
+    ``gat-dr``'s below: linked mean < 0.06 m, < 0.08 m after 2 s; f2 mean < 0.08 m, < 0.12
+    m after 2 s.
+    """
+    from resform.deployment.policy import LawPolicy
+
+    law = LawPolicy("relay-keep", 0.1, 1.0 / 30.0, comm_range=0.8)  # paper_flight's 30 Hz
+    _, res, log, _, err, att, mean, late = _nominal_flight(rig_factory, law, "relay-keep")
+    assert log.header["policy"]["metadata"]["keep_range"] == repr(0.8 - 0.02)
+    assert att[:, 0].mean() > 0.1 and not att[:, 1:].any()
+    assert (mean[1:] < 0.06).all() and (late[1:] < 0.08).all(), (mean, late)
+    assert mean[0] < 0.08 and late[0] < 0.12, (mean, late)
     assert res.overruns <= 0.05 * res.ticks
 
 

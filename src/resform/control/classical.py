@@ -194,7 +194,8 @@ class PredictiveDisplacementController(AccelerationController):
     def __init__(self, scenario: Scenario, kp: float = KP, kv: float = KV) -> None:
         super().__init__(scenario, kp, kv)
         self.dt = scenario.dt
-        self.law = laws.MemoryLaw(self.name, self.tau, self.dt, kp=self.kp, kv=self.kv)
+        self.law = laws.MemoryLaw(self.name, self.tau, self.dt, kp=self.kp, kv=self.kv,
+                                  comm_range=scenario.comm_range)  # used by relay-keep only
 
     @property
     def memory(self) -> memory.LeaderMemory | None:
@@ -295,7 +296,8 @@ class RelayAheadController(RelaySensedController):
         super().__init__(scenario, kp, kv)
         self.law = laws.MemoryLaw(self.name, self.tau, self.dt, kp=self.kp, kv=self.kv,
                                   ahead_steps=scenario.sensing.delay + scenario.actuation.delay,
-                                  v_max=self.v_max, accel_max=scenario.dynamics.accel_max)
+                                  v_max=self.v_max, accel_max=scenario.dynamics.accel_max,
+                                  comm_range=scenario.comm_range)  # used by relay-keep only
 
     def _command(self, meas: Measurements) -> torch.Tensor:
         v_cmd = self.law.velocity_command(meas)
@@ -316,6 +318,19 @@ class RelayAheadController(RelaySensedController):
         return act
 
 
+class RelayKeepController(RelayAheadController):
+    """``relay-ahead`` whose jammed follower keeps its nearest sensed neighbour within
+    ``d_c - laws.KEEP_MARGIN`` (ours, issue 14): the target slot moves towards that
+    neighbour just enough (:func:`resform.control.laws.keep_neighbour_target`). A follower
+    whose only neighbour sits at the edge of the sensing range then keeps the relay that
+    feeds its estimate, where on its exact slot it loses it whenever the neighbour drifts a
+    millimetre out. Everywhere else (linked, leader sensed, no neighbour, or a slot well
+    inside the range) it is ``relay-ahead``, command for command.
+    """
+
+    name = "relay-keep"  # RelayAheadController builds the law by this name
+
+
 CLASSICAL = {
     "displacement": DisplacementController,
     "distance": DistanceController,
@@ -326,4 +341,5 @@ CLASSICAL = {
     "relay-reference": RelayReferenceController,
     "relay-sensed": RelaySensedController,
     "relay-ahead": RelayAheadController,
+    "relay-keep": RelayKeepController,
 }

@@ -17,8 +17,10 @@ v_1 + tau a_1 - e_i / (4 tau)``, which no longer depends on the follower's own v
 memory), ``relay-displacement`` (memory plus estimates relayed by neighbours),
 ``relay-reference`` (the relay with critically damped gains), ``relay-sensed``
 (``relay-reference`` whose relay trusts a range-sensed leader over the link: spoofing)
-and ``relay-ahead`` (``relay-sensed`` flown on the state it predicts for the step its
-command acts, through a measurement and a command delay: :func:`predict_ahead`).
+``relay-ahead`` (``relay-sensed`` flown on the state it predicts for the step its
+command acts, through a measurement and a command delay: :func:`predict_ahead`) and
+``relay-keep`` (``relay-ahead`` whose jammed follower keeps its nearest sensed neighbour
+in range: :func:`keep_neighbour_target`).
 
 Shapes: B environments (1 in flight), F followers; every array ``[B, F, 3]``.
 """
@@ -114,18 +116,61 @@ def predict_ahead(mem: memory.LeaderMemory, ego_vel: Array, commands: list[Array
     return mem._replace(rel=rel, vel=vel, acc=acc, ego_vel=v), v
 
 
+#: m: ``relay-keep`` keeps its neighbour this far inside the sensing range d_c (four
+#: standard deviations of the paper rig's 5 mm motion-capture noise; not fitted).
+KEEP_MARGIN = 0.02
+
+
+def keep_neighbour_target(meas: Measurements, mem: memory.LeaderMemory,
+                          keep_range: float) -> Array:
+    """The slots a jammed follower flies to so that it keeps its nearest sensed neighbour
+    within ``keep_range`` (ours, issue 14: the mechanism the learned ``gat-dr`` found).
+
+    A follower with neither a link nor the leader in sensing range gets its leader
+    estimate relayed by a sensed neighbour; if it flies exactly on a slot at the edge of
+    the sensing range, that neighbour drops in and out of range and the relay with it.
+    For such a follower (link down, no leader sensed, an estimate known, a follower
+    neighbour sensed), with ``n = r_i + (p_j - p_i)`` its nearest sensed neighbour j's
+    position relative to the estimated leader, the target slot is ``n + q min(1,
+    keep_range / |q|)``, ``q = p*_1i - n``: its own slot where that is within
+    ``keep_range`` of j, else the nearest point to it that is. Every other follower keeps
+    its slot ``p*_1i``.
+
+    Shapes: ``mem.rel`` ``[B, F, 3]``; ``meas.nbr_rel`` ``[B, F, M, 3]``; returns ``[B, F,
+    3]``.
+    """
+    xp = array_namespace(mem.rel)
+    B, F, M = meas.nbr_mask.shape
+    follower = meas.nbr_mask & (meas.nbr_index > 0)
+    sees_leader = xp.any(meas.nbr_mask & (meas.nbr_index == 0), axis=-1)
+    dist = xp.where(follower, xp.linalg.vector_norm(meas.nbr_rel, axis=-1),
+                    xp.full_like(meas.nbr_rel[..., 0], math.inf))
+    nearest = xp.argmin(dist, axis=-1)[..., None]  # [B, F, 1]
+    rel_ij = xp.take_along_axis(meas.nbr_rel, xp.broadcast_to(nearest[..., None], (B, F, 1, 3)),
+                                axis=2)[:, :, 0, :]
+    nbr = mem.rel + rel_ij
+    q = meas.offsets - nbr
+    n = xp.linalg.vector_norm(q, axis=-1, keepdims=True)
+    target = nbr + q * xp.clip(keep_range / xp.clip(n, min=1e-12), max=1.0)
+    acts = xp.any(follower, axis=-1) & ~meas.link_up & ~sees_leader & mem.known
+    return xp.where(acts[..., None], target, meas.offsets + xp.zeros_like(target))
+
+
 @dataclass(frozen=True)
 class LawSpec:
     """One learning-free law: its memory (``None``, ``"own"`` or ``"relay"``, as
     :data:`resform.simulation.memory.MEMORY_SOURCES`), whether its gains are the
     critically damped ones (else the paper's), and what its relay trusts first
     (:data:`resform.simulation.memory.TRUSTS`); ``ahead``: whether it flies on the state
-    predicted for the step its command acts (:func:`predict_ahead`)."""
+    predicted for the step its command acts (:func:`predict_ahead`); ``keep``: whether a
+    jammed follower keeps its nearest sensed neighbour in range
+    (:func:`keep_neighbour_target`)."""
 
     memory: str | None
     critical: bool = False
     trust: str = "link"
     ahead: bool = False
+    keep: bool = False
 
 
 #: The laws :class:`MemoryLaw` runs (``resform fly`` with ``policy.source`` one of them).
@@ -136,6 +181,7 @@ LAWS: dict[str, LawSpec] = {
     "relay-reference": LawSpec("relay", critical=True),
     "relay-sensed": LawSpec("relay", critical=True, trust="sensed"),
     "relay-ahead": LawSpec("relay", critical=True, trust="sensed", ahead=True),
+    "relay-keep": LawSpec("relay", critical=True, trust="sensed", ahead=True, keep=True),
 }
 
 
@@ -153,11 +199,16 @@ class MemoryLaw:
     the velocity loop's ``accel_max``; it needs :meth:`velocity_command` (its own
     velocity is the predicted one, not the measured). ``ahead_steps = 0``: the law
     without prediction, exactly.
+
+    A law with ``spec.keep`` needs ``comm_range``, the neighbour sensing range d_c (m): its
+    jammed followers keep their nearest sensed neighbour within ``comm_range -
+    KEEP_MARGIN`` (:func:`keep_neighbour_target`).
     """
 
     def __init__(self, name: str, tau: float, dt: float, kp: float | None = None,
                  kv: float | None = None, ahead_steps: int = 0,
-                 v_max: float = math.inf, accel_max: float = math.inf) -> None:
+                 v_max: float = math.inf, accel_max: float = math.inf,
+                 comm_range: float | None = None) -> None:
         if name not in LAWS:
             raise ValueError(f"unknown law {name!r} (known: {', '.join(LAWS)})")
         if not tau > 0 or not dt > 0:
@@ -171,6 +222,12 @@ class MemoryLaw:
             raise ValueError(f"law {name}: ahead_steps must be 0"
                              f"{' or more' if self.spec.ahead else ''}, not {ahead_steps!r}")
         self.ahead_steps, self.v_max, self.accel_max = int(ahead_steps), v_max, accel_max
+        self.keep_range: float | None = None
+        if self.spec.keep:
+            if comm_range is None or not KEEP_MARGIN < comm_range < math.inf:
+                raise ValueError(f"law {name}: comm_range (the sensing range d_c, m) must be "
+                                 f"finite and above {KEEP_MARGIN} m, not {comm_range!r}")
+            self.keep_range = float(comm_range) - KEEP_MARGIN
         self.memory: memory.LeaderMemory | None = None
         self.commands: list[Array] = []  # the last ahead_steps commands, oldest first
 
@@ -198,6 +255,8 @@ class MemoryLaw:
                                      self.dt)
             acc = mem.acc
             meas = meas._replace(ego_vel=ego)
+        if self.keep_range is not None:
+            meas = meas._replace(offsets=keep_neighbour_target(meas, mem, self.keep_range))
         return acceleration_on_memory(meas, mem, self.kp, self.kv, acc,
                                       linked_on_link=self.spec.trust == "link"), ego
 

@@ -101,9 +101,9 @@ class AttackerConfig:
 class PolicyConfig:
     """``source``: a shipped policy name (gat | gat-dr | ...), a policy or run directory, an
     ``.onnx`` file, or a learning-free law of :data:`resform.control.laws.LAWS`
-    (``relay-ahead`` | ``relay-sensed`` | ``relay-reference`` | ``relay-displacement`` |
-    ``pred-displacement`` | ``displacement``). ``velocity``: what the observation's
-    velocities are, ``"mocap"`` (filtered finite differences of the poses) or
+    (``relay-keep`` | ``relay-ahead`` | ``relay-sensed`` | ``relay-reference`` |
+    ``relay-displacement`` | ``pred-displacement`` | ``displacement``). ``velocity``: what
+    the observation's velocities are, ``"mocap"`` (filtered finite differences of the poses) or
     ``"command"`` (the last world velocity command, as the paper's real flight did).
     ``hold_ticks``: run the policy every k-th tick and hold its action in between (1:
     every tick)."""
@@ -143,8 +143,9 @@ class ControlConfig:
     (``policy.source`` a law), and the law constant of an ONNX policy with a ``law`` input
     (trained with ``law_per_scenario``); 0.1 s is the simulator's point mass.
     ``law_latency``: the time (s) from a motion-capture frame to the drones acting on the
-    command made from it; ``relay-ahead`` predicts that far ahead (rounded to control
-    ticks, :func:`resform.control.laws.predict_ahead`), every other policy ignores it."""
+    command made from it; ``relay-ahead`` and ``relay-keep`` predict that far ahead
+    (rounded to control ticks, :func:`resform.control.laws.predict_ahead`), every other
+    policy ignores it."""
 
     control_hz: float = 30.0
     leader_kp: float = 1.5

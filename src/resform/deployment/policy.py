@@ -144,7 +144,9 @@ class LawPolicy:
     ``tau``: the drones' velocity-loop time constant the law assumes (``control.law_tau``);
     ``ahead_steps``: the ticks ``relay-ahead`` predicts (``control.law_latency``), its
     remembered commands unlimited (the runtime's own limits rarely bind in formation);
-    ``n_max``: the neighbours sensed (the simulator's default buffer).
+    ``n_max``: the neighbours sensed (the simulator's default buffer); ``comm_range``: the
+    sensing range d_c (``formation.comm_range``), which ``relay-keep`` keeps its
+    neighbour inside.
     """
 
     n_max = 6
@@ -152,14 +154,16 @@ class LawPolicy:
     leader_acc = False
     self_dim = 10
 
-    def __init__(self, name: str, tau: float, dt: float, ahead_steps: int = 0) -> None:
-        self.law = MemoryLaw(name, tau, dt, ahead_steps=ahead_steps)
+    def __init__(self, name: str, tau: float, dt: float, ahead_steps: int = 0,
+                 comm_range: float | None = None) -> None:
+        self.law = MemoryLaw(name, tau, dt, ahead_steps=ahead_steps, comm_range=comm_range)
         self.name = name
         self.path = Path(name)
         self.metadata: dict[str, str] = {
             "law": name, "tau": repr(self.law.tau), "kp": repr(self.law.kp),
             "kv": repr(self.law.kv), "memory_source": self.law.spec.memory or "none",
-            "ahead_steps": str(self.law.ahead_steps)}
+            "ahead_steps": str(self.law.ahead_steps),
+            "keep_range": repr(self.law.keep_range)}
 
     def reset(self) -> None:
         self.law.reset()
@@ -171,13 +175,14 @@ class LawPolicy:
 
 def load_flight_policy(cfg: FlightConfig) -> OnnxPolicy | LawPolicy:
     """The policy a flight config names: a law of :data:`~resform.control.laws.LAWS`
-    (``control.law_tau``, ticked at ``control.control_hz``; ``relay-ahead`` predicts
-    ``control.law_latency`` ahead) or an ONNX policy
+    (``control.law_tau``, ticked at ``control.control_hz``; ``relay-ahead`` and
+    ``relay-keep`` predict ``control.law_latency`` ahead, ``relay-keep`` keeps its
+    neighbour inside ``formation.comm_range``) or an ONNX policy
     (:func:`resolve_policy_onnx`; a ``law`` input, too, takes ``control.law_tau``)."""
     if cfg.policy.source in LAWS:
         ahead = round(cfg.control.law_latency * cfg.control.control_hz) \
             if LAWS[cfg.policy.source].ahead else 0
         return LawPolicy(cfg.policy.source, cfg.control.law_tau, 1.0 / cfg.control.control_hz,
-                         ahead_steps=ahead)
+                         ahead_steps=ahead, comm_range=cfg.comm_range)
     return OnnxPolicy(resolve_policy_onnx(cfg.policy.source, cfg.policy.onnx_cache),
                       law_tau=cfg.control.law_tau)
