@@ -3,7 +3,7 @@
     .venv/bin/python scripts/robustness_columns.py docs/robustness_pred.json \
         docs/robustness.json --controllers pred-displacement,displacement,nbr-displacement,gat
 
-Each axis's hardest tested value, e_f / cr per controller (rows of the same controller
+Each axis's hardest tested value (its last in the matrix's order), e_f / cr per controller (rows of the same controller
 and cell must agree across files), then how many of the cells each controller has the
 lowest e_f in, and the lowest e_f among those with cr <= 0.005 (issue 14's bar): no
 figure in the docs is typed by hand.
@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+
+from resform.evaluation.robustness import AXES
 
 CR_BAR = 0.005
 
@@ -34,6 +36,8 @@ def main() -> int:
                 raise SystemExit(f"{key}: the files disagree")
             by[key] = r
     cells = list(dict.fromkeys((a, v) for c, a, v in by if c == cols[0]))
+    order = {a.name: [str(v) for v in a.values] for a in AXES}  # the matrix's order
+    cells.sort(key=lambda cell: (list(order).index(cell[0]), order[cell[0]].index(cell[1])))
     axes = list(dict.fromkeys(a for a, _ in cells))
     print("| axis | value | " + " | ".join(cols) + " |")
     print("| --- | --- |" + " --- |" * len(cols))
