@@ -3,10 +3,10 @@
     .venv/bin/python scripts/robustness_columns.py docs/robustness_pred.json \
         docs/robustness.json --controllers pred-displacement,displacement,nbr-displacement,gat
 
-Each axis's hardest tested value (its last in the matrix's order), e_f / cr per controller (rows of the same controller
-and cell must agree across files), then how many of the cells each controller has the
-lowest e_f in, and the lowest e_f among those with cr <= 0.005 (issue 14's bar): no
-figure in the docs is typed by hand.
+Each axis's hardest tested value (its last in the matrix's order), e_f / cr per
+controller (rows of the same controller and cell must agree across files), then how
+many of the cells each controller has the lowest e_f in, and the lowest e_f among those
+with cr <= 0.005 (issue 14's bar): no figure in the docs is typed by hand.
 """
 
 from __future__ import annotations
