@@ -459,6 +459,19 @@ def test_predict_ahead_is_the_point_mass_and_the_turning_leader():
     assert same is mem and v0 is out.meas.ego_vel  # no delay: nothing predicted
 
 
+def _same_commands(name_a: str, name_b: str, scen, steps: int = 200) -> None:  # noqa: ANN001
+    """Controllers ``name_a`` and ``name_b`` give the same actions and spoofing flags, step
+    for step, flown by ``name_a`` (2 episodes, seed 2)."""
+    a, b = CLASSICAL[name_a](scen), CLASSICAL[name_b](scen)
+    sim = Simulator(scen, seed=2)
+    out = sim.reset(2)
+    for _ in range(steps):
+        act = a(out.meas)
+        torch.testing.assert_close(act, b(out.meas), atol=0, rtol=0)
+        torch.testing.assert_close(a.suspected, b.suspected)
+        out = sim.step(out.state, act)
+
+
 def test_relay_ahead_removes_most_of_a_delay_and_is_relay_sensed_without_one():
     """The Smith predictor on the paper's Circle with a 0.1 s measurement delay: below a
     third of ``relay-sensed``'s error there. With neither delay its commands are
@@ -468,15 +481,7 @@ def test_relay_ahead_removes_most_of_a_delay_and_is_relay_sensed_without_one():
     plain = run_episodes(delayed, CLASSICAL["relay-sensed"](delayed), "s", 2, seed=1)
     assert ahead.summary()["formation_error"] < plain.summary()["formation_error"] / 3
     assert ahead.summary()["collision_rate"] == 0.0
-    scen = load_scenario("circle")
-    a, b = CLASSICAL["relay-ahead"](scen), CLASSICAL["relay-sensed"](scen)
-    sim = Simulator(scen, seed=2)
-    out = sim.reset(2)
-    for _ in range(200):
-        act = a(out.meas)
-        torch.testing.assert_close(act, b(out.meas), atol=0, rtol=0)
-        torch.testing.assert_close(a.suspected, b.suspected)
-        out = sim.step(out.state, act)
+    _same_commands("relay-ahead", "relay-sensed", load_scenario("circle"))
 
 
 def test_relay_ahead_runs_on_numpy_and_refuses_misuse():
@@ -584,14 +589,7 @@ def test_relay_keep_holds_a_follower_at_the_edge_and_is_relay_ahead_elsewhere():
     assert (f2_ahead > 1.0).sum() >= 3 and (f2_keep > 0.05).sum() <= 1, (f2_ahead, f2_keep)
     assert f2_keep.mean() < f2_ahead.mean() / 3
     assert keep.summary()["collision_rate"] == 0.0
-    scen = load_scenario("circle")
-    a, b = CLASSICAL["relay-keep"](scen), CLASSICAL["relay-ahead"](scen)
-    sim = Simulator(scen, seed=2)
-    out = sim.reset(2)
-    for _ in range(200):
-        act = a(out.meas)
-        torch.testing.assert_close(act, b(out.meas), atol=0, rtol=0)
-        out = sim.step(out.state, act)
+    _same_commands("relay-keep", "relay-ahead", load_scenario("circle"))
 
 
 def test_relay_keep_runs_on_numpy_and_needs_the_sensing_range():
