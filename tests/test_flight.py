@@ -627,6 +627,46 @@ def test_nominal_paper_flight_with_relay_keep(rig_factory) -> None:
     assert res.overruns <= 0.05 * res.ticks
 
 
+def _flight_with_command_delay(rig_factory, law, name: str, delay: float):  # noqa: ANN001, ANN202
+    """The paper's nominal mission flown on fakes whose rc commands act ``delay`` s late."""
+    rig = rig_factory(natnet=True, mission={"duration": 9.0}, fake={"command_delay": delay})
+    res = rig.runtime(law, name).run()
+    assert res.reason == "completed", res.events
+    log = read_flight_log(res.log_path)
+    m = log.phase_mask("mission")
+    err, mt = log.err[m], log.mt[m]
+    assert np.isfinite(err).all()
+    mean = err.mean(axis=0)
+    print(f"{name} (command delay {delay} s): formation error mean", mean.round(3),
+          "max after 2 s", err[mt >= 2.0].max(axis=0).round(3))
+    return res, mean
+
+
+def test_relay_ahead_flies_fakes_with_a_command_delay(rig_factory) -> None:
+    """``relay-ahead`` from a flight config with ``control.law_latency = 0.1`` (3 ticks at
+    30 Hz) on fakes whose rc commands act 0.1 s late (``FakeTello.command_delay``).
+
+    Measured (2026-12-24, one flight each, training beside): the linked f3-f5 mean
+    0.051 / 0.047 / 0.053 m against ``relay-sensed``'s 0.048 / 0.042 / 0.047 on the same
+    delayed rig, and 0.055 against 0.054 with ``law_tau`` 0.15 s (the fakes' own) or 5
+    ticks ahead; f2 varied from 0.07 to 1.97 m between flights. On this rig the prediction
+    does not pay: what the 0.1 s costs the linked followers (about 2.5 cm over the
+    undelayed rig's 0.023-0.028) is not removed, unlike in simulation (93-98 %). Not yet
+    explained; the bound only checks that the prediction flies the delayed rig safely:
+    linked mean < 0.08 m.
+    """
+    from dataclasses import replace
+
+    from resform.deployment.policy import load_flight_policy
+
+    cfg = _law_flight_config("relay-ahead", control_hz=30.0)
+    pol = load_flight_policy(cfg.with_(control=replace(cfg.control, law_latency=0.1)))
+    assert pol.law.ahead_steps == 3
+    res, mean = _flight_with_command_delay(rig_factory, pol, "relay-ahead", 0.1)
+    assert (mean[1:] < 0.08).all(), mean
+    assert res.overruns <= 0.05 * res.ticks
+
+
 def test_nominal_paper_flight_with_gat_dr(rig_factory) -> None:
     """The same flight with the shipped ``gat-dr`` (issue 14's general policy: the
     velocity-reference law on the relayed memory, fed exactly ``relay-reference``'s

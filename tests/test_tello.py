@@ -134,6 +134,25 @@ def test_world_velocity_is_flown_in_the_body_frame(swarm, make_fake) -> None:
     assert wait_for(lambda: fake.rc == (0, 0, 0, 0))
 
 
+def test_fake_command_delay_acts_rc_late_and_in_order(swarm, make_fake) -> None:
+    """``command_delay``: an rc command acts that long after it arrives (the physics steps
+    at 50 Hz, so within a step of it), the commands in order; a bad delay is refused."""
+    fake = make_fake("127.0.0.4", command_delay=0.3)
+    link = make_link(swarm, fake, rc_gain=100.0)
+    link.connect(timeout=2.0)
+    t0 = time.monotonic()
+    link.send_velocity_world((0.2, 0.0, 0.0), 0.0, math.pi / 2)
+    time.sleep(0.15)
+    link.send_velocity_world((0.4, 0.0, 0.0), 0.0, math.pi / 2)
+    assert fake.rc == (0, 0, 0, 0)  # nothing acts yet
+    assert wait_for(lambda: fake.rc == (20, 0, 0, 0), timeout=1.0, period=0.005)
+    assert time.monotonic() - t0 > 0.25
+    assert wait_for(lambda: fake.rc == (40, 0, 0, 0), timeout=1.0)
+    assert time.monotonic() - t0 > 0.4
+    with pytest.raises(ValueError, match="command_delay"):
+        FakeTello("127.0.0.5", 0, command_delay=-0.1)
+
+
 def test_connect_takeoff_rc_land(swarm, make_fake) -> None:
     fake = make_fake("127.0.0.2")
     link = make_link(swarm, fake, rc_gain=100.0, yaw_gain=100.0 / math.radians(100.0))

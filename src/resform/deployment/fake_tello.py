@@ -30,6 +30,10 @@ Fault injection (plain attributes, may be changed while running):
 * ``malformed``: every reply and state packet is garbage (non-UTF-8, empty, unprintable, text);
 * ``reply_delay``: seconds added to every reply; replies still leave in order, like the real one;
 * ``drop_probability``: each incoming datagram, reply and state packet is lost with this chance.
+
+``command_delay`` (s, default 0; a constructor argument): an ``rc`` command acts this long
+after it arrives (the drone's own command latency: radio, firmware, motors), each in the
+order received. It is what ``relay-ahead``'s ``control.law_latency`` predicts through.
 """
 
 from __future__ import annotations
@@ -77,6 +81,7 @@ class FakeTello:
         name: str | None = None,
         dynamics: str = "kinematic",
         preset: str = "tello",
+        command_delay: float = 0.0,
     ) -> None:
         if dynamics not in ("kinematic", "quadrotor"):
             raise ValueError(f"FakeTello: dynamics must be 'kinematic' or 'quadrotor', "
@@ -95,6 +100,11 @@ class FakeTello:
         self.max_speed = float(max_speed)
         self.max_yaw_rate = float(max_yaw_rate)
         self.velocity_tau = float(velocity_tau)
+        if not 0.0 <= command_delay < 10.0:
+            raise ValueError(f"FakeTello: command_delay must be in [0, 10) s, "
+                             f"got {command_delay!r}")
+        self.command_delay = float(command_delay)
+        self._rc_queue: collections.deque = collections.deque()  # (due time, rc values)
         self.takeoff_height = float(takeoff_height)
         self.takeoff_duration = float(takeoff_duration)
         self.land_speed = float(land_speed)
@@ -300,7 +310,10 @@ class FakeTello:
             except ValueError:
                 values = ()
             if len(values) == 4:
-                self._rc = values  # type: ignore[assignment]
+                if self.command_delay > 0.0:
+                    self._rc_queue.append((time.monotonic() + self.command_delay, values))
+                else:
+                    self._rc = values  # type: ignore[assignment]
             return None  # rc is never answered
         if len(parts) != 1:
             return "error"
@@ -310,6 +323,7 @@ class FakeTello:
             self._phase = "takeoff"
             self._takeoff_requester = src
             self._rc = (0, 0, 0, 0)
+            self._rc_queue.clear()
             return None  # answered when the climb is done
         if cmd == "land":
             if self._phase == "landed":
@@ -357,11 +371,14 @@ class FakeTello:
         self._vel_body = [0.0, 0.0, 0.0]
         self._yaw_rate = 0.0
         self._rc = (0, 0, 0, 0)
+        self._rc_queue.clear()
 
     def _step(self, dt: float) -> None:
         pending: list[tuple[str, tuple[str, int]]] = []
         with self._lock:
             now = time.monotonic()
+            while self._rc_queue and self._rc_queue[0][0] <= now:  # delayed rc commands due
+                self._rc = self._rc_queue.popleft()[1]
             if self._phase != "landed":
                 self._motor_time += dt
             if self._phase == "flying" and now - self._last_rx > self.auto_land_timeout:
