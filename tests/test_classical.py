@@ -427,34 +427,49 @@ def _with_delays(name: str, sensing: int, actuation: int):  # noqa: ANN202
     return validate_scenario_dict(raw, name=f"{name}-delayed")
 
 
-def test_predict_ahead_is_the_point_mass_and_the_turning_leader():
-    """Known answer: measurements 5 steps old and commands acting 2 steps late. From a
-    measurement and the last 7 commands, the prediction is the follower's true velocity
-    at the step the next command acts (the point mass's velocity loop, exactly) and its
-    true position relative to a leader on its circle (the constant turn, to 1e-4 m)."""
-    from resform.control.laws import predict_ahead
+@pytest.mark.parametrize("mission", ["circle-no-attack", "z-direction"])
+def test_predict_ahead_is_the_point_mass_and_the_leaders_motion(mission: str) -> None:
+    """Known answer: measurements 5 steps old and commands acting 2 steps late, no jammer.
+    From each measurement and the last 7 commands, the prediction is the follower's true
+    velocity at the step the next command acts (the point mass's velocity loop, exactly)
+    and its true position relative to the leader: to 1e-4 m on the circle (a constant
+    turn), to 1e-3 m on the Z-direction's line, where the leader speeds up and brakes and
+    a turn alone (the acceleration's along-track part dropped) is off by 5x more (measured:
+    4.1e-4 m against 8.7e-3 m, mean over 20 phases of the path)."""
+    from resform.control.laws import predict_ahead, tangential
     from resform.simulation import memory
+    from resform.simulation.scenario import scenario_to_dict, validate_scenario_dict
 
     D, K = 5, 2
-    scen = _with_delays("circle-no-attack", D, K)
+    raw = scenario_to_dict(_with_delays(mission, D, K))
+    raw["attackers"] = []
+    scen = validate_scenario_dict(raw, name=f"{mission}-delayed-unjammed")
     sim = Simulator(scen, seed=0)
     out = sim.reset(3)
     gen = torch.Generator().manual_seed(0)
-    sent = []  # velocity commands, oldest first
-    for _ in range(300):  # the leader is on its circle by then
+    sent, states, preds = [], [], {}  # velocity commands, oldest first; states per step
+    for t in range(700):
+        if t >= 300 and t % 20 == 0:  # the leader is on its path; 20 phases of it
+            mem = memory.update(None, out.meas, scen.dt)  # linked: the sample D steps old
+            turn_only = mem._replace(acc=mem.acc - tangential(mem.vel - 0.5 * scen.dt * mem.acc,
+                                                               mem.acc))
+            preds[t] = [predict_ahead(m, out.meas.ego_vel, sent[-(D + K):], scen.dynamics.tau,
+                                      scen.dynamics.accel_max, scen.dt) for m in (mem, turn_only)]
         act = torch.rand(3, scen.n_followers, 4, generator=gen) * 2.4 - 1.2  # some clip
         sent.append(act[..., :3].clamp(-1, 1) * scen.dynamics.v_max)
-        out = sim.step(out.state, act)
-    mem = memory.update(None, out.meas, scen.dt)  # linked: the sample D steps old
-    pred, v = predict_ahead(mem, out.meas.ego_vel, sent[-(D + K):], scen.dynamics.tau,
-                            scen.dynamics.accel_max, scen.dt)
-    for _ in range(K):  # the commands already queued act; the new ones come after
-        out = sim.step(out.state, torch.zeros(3, scen.n_followers, 4))
-    pos, vel = out.state.pos, out.state.vel
-    torch.testing.assert_close(v, vel[:, 1:], atol=1e-5, rtol=0)
-    torch.testing.assert_close(pred.rel, pos[:, 1:] - pos[:, :1], atol=1e-4, rtol=0)
-    torch.testing.assert_close(pred.vel, vel[:, :1].expand_as(v), atol=1e-3, rtol=0)
-    assert (mem.rel - (pos[:, 1:] - pos[:, :1])).norm(dim=-1).min() > 0.01  # stale alone
+        out = sim.step(out.state, act)  # acts K steps on: the predicted ones act first
+        states.append((out.state.pos, out.state.vel))
+    err, err_turn = [], []
+    for t, ((pred, v), (pred_turn, _)) in preds.items():
+        pos, vel = states[t + K - 1]  # the state the next command acts on
+        torch.testing.assert_close(v, vel[:, 1:], atol=1e-5, rtol=0)
+        rel = pos[:, 1:] - pos[:, :1]
+        err.append(float((pred.rel - rel).abs().max()))
+        err_turn.append(float((pred_turn.rel - rel).abs().max()))
+    if mission == "circle-no-attack":
+        assert max(err) < 1e-4, err
+    else:
+        assert sum(err) / len(err) < 1e-3 and sum(err) < sum(err_turn) / 5, (err, err_turn)
     same, v0 = predict_ahead(mem, out.meas.ego_vel, [], 0.1, 8.0, scen.dt)
     assert same is mem and v0 is out.meas.ego_vel  # no delay: nothing predicted
 

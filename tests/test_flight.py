@@ -642,28 +642,29 @@ def _flight_with_command_delay(rig_factory, law, name: str, delay: float):  # no
     return res, mean
 
 
-def test_relay_ahead_flies_fakes_with_a_command_delay(rig_factory) -> None:
+def test_relay_ahead_predicts_through_the_fakes_command_delay(rig_factory) -> None:
     """``relay-ahead`` from a flight config with ``control.law_latency = 0.1`` (3 ticks at
-    30 Hz) on fakes whose rc commands act 0.1 s late (``FakeTello.command_delay``).
+    30 Hz) on fakes whose rc commands act 0.1 s late (``FakeTello.command_delay``),
+    against ``relay-sensed`` (no prediction) on the same delayed rig.
 
-    Measured (2026-12-24, one flight each, training beside): the linked f3-f5 mean
-    0.051 / 0.047 / 0.053 m against ``relay-sensed``'s 0.048 / 0.042 / 0.047 on the same
-    delayed rig, and 0.055 against 0.054 with ``law_tau`` 0.15 s (the fakes' own) or 5
-    ticks ahead; f2 varied from 0.07 to 1.97 m between flights. On this rig the prediction
-    does not pay: what the 0.1 s costs the linked followers (about 2.5 cm over the
-    undelayed rig's 0.023-0.028) is not removed, unlike in simulation (93-98 %). Not yet
-    explained; the bound only checks that the prediction flies the delayed rig safely:
-    linked mean < 0.08 m.
+    Measured (2026-12-24, 3 flights each, a training beside): the linked f3-f5 mean
+    0.030-0.038 m against ``relay-sensed``'s 0.042-0.048 (the undelayed rig: 0.023-0.028),
+    so the prediction removes about half of what the 0.1 s costs them. Before the
+    predictor took the leader's along-track acceleration (``laws.tangential``) it removed
+    none (0.047-0.058). The jammed f2 is not bounded (0.30-0.38 m with the prediction,
+    0.31-1.96 without). Bound: the linked mean below 0.9x ``relay-sensed``'s.
     """
     from dataclasses import replace
 
-    from resform.deployment.policy import load_flight_policy
+    from resform.deployment.policy import LawPolicy, load_flight_policy
 
     cfg = _law_flight_config("relay-ahead", control_hz=30.0)
     pol = load_flight_policy(cfg.with_(control=replace(cfg.control, law_latency=0.1)))
     assert pol.law.ahead_steps == 3
-    res, mean = _flight_with_command_delay(rig_factory, pol, "relay-ahead", 0.1)
-    assert (mean[1:] < 0.08).all(), mean
+    res, ahead = _flight_with_command_delay(rig_factory, pol, "relay-ahead", 0.1)
+    _, plain = _flight_with_command_delay(
+        rig_factory, LawPolicy("relay-sensed", 0.1, 1.0 / 30.0), "relay-sensed", 0.1)
+    assert ahead[1:].mean() < 0.9 * plain[1:].mean(), (ahead, plain)
     assert res.overruns <= 0.05 * res.ticks
 
 

@@ -81,6 +81,19 @@ def _clip_norm(x: Array, limit: float) -> Array:
     return x * xp.clip(limit / xp.clip(n, min=1e-12), max=1.0)
 
 
+def tangential(vel: Array, acc: Array) -> Array:
+    """The part of the leader's acceleration ``acc`` that its turn rate
+    (:func:`resform.simulation.memory.turn_rate`) does not explain: ``(a . v) v / |v|^2``,
+    along its velocity, or all of it where ``|v|`` is below the turn model's
+    ``MIN_TURN_SPEED`` (there the turn rate is zero). Zero on a circle flown at constant
+    speed, all of the acceleration on a line. Shapes ``[..., 3]``."""
+    xp = array_namespace(vel)
+    v2 = xp.sum(vel * vel, axis=-1, keepdims=True)
+    floor = memory.MIN_TURN_SPEED ** 2
+    along = xp.sum(acc * vel, axis=-1, keepdims=True) / xp.clip(v2, min=floor) * vel
+    return xp.where(v2 > floor, along, acc)
+
+
 def predict_ahead(mem: memory.LeaderMemory, ego_vel: Array, commands: list[Array],
                   tau: float, accel_max: float, dt: float) -> tuple[memory.LeaderMemory, Array]:
     """The leader estimate and the follower's own velocity ``len(commands)`` steps after
@@ -92,9 +105,12 @@ def predict_ahead(mem: memory.LeaderMemory, ego_vel: Array, commands: list[Array
     (known exactly: ``commands``, the last ``H`` velocity commands, oldest first), as the
     simulator's point mass does: ``v <- v + clip_|.|((u - v) / tau, accel_max) dt``. The
     leader turns at the estimate's turn rate (``mem.vel`` and ``mem.acc`` rotated by
-    ``omega dt`` per step, the constant-turn-rate model of :mod:`resform.simulation.memory`),
-    and the relative position integrates both, semi-implicitly like the simulator:
-    ``r <- r + (v_i - v_1) dt``. With no command (``H = 0``) it returns its inputs.
+    ``omega dt`` per step, the constant-turn-rate model of :mod:`resform.simulation.memory`)
+    and speeds up or brakes with the part of its acceleration along its velocity, which a
+    turn does not explain (:func:`tangential`; all of it below the turn model's 0.1 m/s):
+    ``v_1 <- R(omega dt) v_1 + a_t dt``. The relative position integrates both,
+    semi-implicitly like the simulator: ``r <- r + (v_i - v_1) dt``. With no command
+    (``H = 0``) it returns its inputs.
 
     Shapes: ``mem`` fields and ``ego_vel`` ``[B, F, 3]``; each command ``[B, F, 3]``.
     Returns the predicted memory (``rel``, ``vel``, ``acc`` moved; ``ego_vel`` the
@@ -110,7 +126,10 @@ def predict_ahead(mem: memory.LeaderMemory, ego_vel: Array, commands: list[Array
     rel, vel, acc, v = mem.rel, mem.vel, mem.acc, ego_vel
     for u in commands:
         v = v + _clip_norm((u - v) / tau, accel_max) * dt
-        vel = vel * c + memory.cross(k, vel) * s  # omega is normal to v_1 (Rodrigues)
+        # a_t acts over the step that ends at v_1: project on the step's mid velocity (on
+        # a circle a is normal to it, not to v_1, whose last step turned it by omega dt)
+        speed_up = tangential(vel - 0.5 * dt * acc, acc)
+        vel = vel * c + memory.cross(k, vel) * s + speed_up * dt  # Rodrigues: omega _|_ v_1
         acc = acc * c + memory.cross(k, acc) * s
         rel = rel + (v - vel) * dt
     return mem._replace(rel=rel, vel=vel, acc=acc, ego_vel=v), v
