@@ -638,3 +638,60 @@ def test_relay_keep_runs_on_numpy_and_needs_the_sensing_range():
     for bad in (None, float("inf"), 0.01):
         with pytest.raises(ValueError, match="relay-keep: comm_range"):
             MemoryLaw("relay-keep", 0.1, 0.02, comm_range=bad)
+
+
+def test_reach_slot_target_moves_an_isolated_slot_within_reach_of_the_nearest():
+    """Known answers on the paper's grid with its columns 0.9 m apart (d_c 0.8): jammed F2
+    flies to 0.78 m from F3's slot, along the row; linked followers, a jammed follower with
+    no estimate or one seeing the leader, and every follower of the paper's 0.5 m grid keep
+    their slots."""
+    from resform.control.laws import KEEP_MARGIN, reach_slot_target
+    from resform.simulation.memory import LeaderMemory
+    from resform.simulation.observation import Measurements
+
+    def case(spacing: float, link_f2: bool = False, known: bool = True,
+             leader_seen: bool = False):  # noqa: ANN202
+        offs = torch.tensor([[-spacing, 1.0, 0.0], [0.0, 1.0, 0.0], [spacing, 1.0, 0.0],
+                             [-spacing, 2.0, 0.0], [0.0, 2.0, 0.0], [spacing, 2.0, 0.0]])
+        z = torch.zeros(1, 6, 3)
+        mask = torch.zeros(1, 6, 1, dtype=torch.bool)
+        mask[0, 0, 0] = leader_seen
+        meas = Measurements(ego_vel=z, link_up=torch.tensor([[link_f2] + [True] * 5]),
+                            leader_rel=z, leader_vel=z, leader_acc=z,
+                            nbr_rel=torch.zeros(1, 6, 1, 3), nbr_vel=torch.zeros(1, 6, 1, 3),
+                            nbr_offset=torch.zeros(1, 6, 1, 3), nbr_mask=mask,
+                            nbr_index=torch.zeros(1, 6, 1, dtype=torch.long), offsets=offs)
+        mem = LeaderMemory(rel=offs[None].clone(), vel=z, omega=z, ego_vel=z,
+                           age=torch.zeros(1, 6), known=torch.full((1, 6), known), acc=z)
+        return reach_slot_target(meas, mem, 0.8 - KEEP_MARGIN), offs.expand(1, 6, 3)
+
+    got, slots = case(0.9)
+    want = slots.clone()
+    want[0, 0, 0] = -0.78
+    torch.testing.assert_close(got, want, atol=1e-6, rtol=0)
+    for kw in ({"spacing": 0.5}, {"spacing": 0.9, "link_f2": True},
+               {"spacing": 0.9, "known": False}, {"spacing": 0.9, "leader_seen": True}):
+        got, slots = case(**kw)
+        torch.testing.assert_close(got, slots, atol=0, rtol=0)
+
+
+def test_relay_reach_holds_the_edge_and_the_blind_follower_and_is_relay_ahead_elsewhere():
+    """On ``neighbour-edge`` 0.8 and 0.9 (seed 0) ``relay-reach`` holds F2 in every episode,
+    where ``relay-ahead`` loses it (above 1 m in some). Measured per episode: 0.009-0.064 m
+    at 0.8 (``gat-dr`` 0.007-0.069), 0.11-0.27 m at 0.9, where F2 flies 12 cm off its slot
+    while jammed (``relay-ahead`` 1.4-2.3 m). On the paper's Circle, whose slots are all
+    within reach of another, its commands are ``relay-ahead``'s, step for step."""
+    from resform.evaluation.robustness import build_cells
+    from resform.simulation.scenario import validate_scenario_dict
+
+    for value in (0.8, 0.9):
+        cell = next(c for c in build_cells(["neighbour-edge"]) if c.value == value)
+        scen = validate_scenario_dict(cell.scenario, name=f"edge-{value}")
+        reach = run_episodes(scen, CLASSICAL["relay-reach"](scen), "r", 10, seed=0)
+        ahead = run_episodes(scen, CLASSICAL["relay-ahead"](scen), "a", 10, seed=0)
+        f2_reach = reach.formation_error[:, :, 0].mean(axis=0)  # per episode
+        f2_ahead = ahead.formation_error[:, :, 0].mean(axis=0)
+        bound = 0.1 if value == 0.8 else 0.3  # at 0.9 F2 flies 12 cm off its slot, jammed
+        assert f2_ahead.max() > 1.0 and f2_reach.max() < bound, (value, f2_ahead, f2_reach)
+        assert reach.summary()["collision_rate"] == 0.0
+    _same_commands("relay-reach", "relay-ahead", load_scenario("circle"))

@@ -460,8 +460,9 @@ def test_flight_flies_relay_ahead_with_control_law_latency() -> None:
         return cfg.with_(control=replace(cfg.control, law_latency=latency))
 
     assert load_flight_policy(config("relay-ahead", 0.06)).law.ahead_steps == 3
-    keep = load_flight_policy(config("relay-keep", 0.06)).law
-    assert keep.ahead_steps == 3 and keep.keep_range == pytest.approx(0.8 - 0.02)
+    for law in ("relay-keep", "relay-reach"):
+        keep = load_flight_policy(config(law, 0.06)).law
+        assert keep.ahead_steps == 3 and keep.keep_range == pytest.approx(0.8 - 0.02)
     assert load_flight_policy(config("relay-sensed", 0.06)).law.ahead_steps == 0
     cmds = {}
     for law, latency in (("relay-ahead", 0.0), ("relay-sensed", 0.0), ("relay-ahead", 0.06)):
@@ -665,6 +666,27 @@ def test_relay_ahead_predicts_through_the_fakes_command_delay(rig_factory) -> No
     _, plain = _flight_with_command_delay(
         rig_factory, LawPolicy("relay-sensed", 0.1, 1.0 / 30.0), "relay-sensed", 0.1)
     assert ahead[1:].mean() < 0.9 * plain[1:].mean(), (ahead, plain)
+    assert res.overruns <= 0.05 * res.ticks
+
+
+def test_nominal_paper_flight_with_relay_reach(rig_factory) -> None:
+    """The same flight with the learning-free ``relay-reach`` (``relay-ahead`` whose jammed
+    follower keeps the formation's nearest slot within ``d_c - 0.02`` m, from the geometry
+    alone): the jammed f2, whose nearest slot (f3's) is exactly d_c away, flies 2 cm
+    towards it from the first jammed tick.
+
+    Measured (2026-12-24, 3 flights): f2 mean 0.031 m, max 0.038-0.044 m after 2 s (jammed
+    51 % of the mission); ``relay-keep`` 0.032 / 0.039-0.040, ``gat-dr`` 0.028-0.030 /
+    0.032-0.039, ``relay-reference`` 0.25-1.77 m mean. Bounds as ``gat-dr``'s: linked mean
+    < 0.06 m, < 0.08 m after 2 s; f2 mean < 0.08 m, < 0.12 m after 2 s.
+    """
+    from resform.deployment.policy import LawPolicy
+
+    law = LawPolicy("relay-reach", 0.1, 1.0 / 30.0, comm_range=0.8)  # paper_flight's 30 Hz
+    _, res, log, _, err, att, mean, late = _nominal_flight(rig_factory, law, "relay-reach")
+    assert att[:, 0].mean() > 0.1 and not att[:, 1:].any()
+    assert (mean[1:] < 0.06).all() and (late[1:] < 0.08).all(), (mean, late)
+    assert mean[0] < 0.08 and late[0] < 0.12, (mean, late)
     assert res.overruns <= 0.05 * res.ticks
 
 

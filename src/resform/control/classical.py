@@ -331,6 +331,18 @@ class RelayKeepController(RelayAheadController):
     name = "relay-keep"  # RelayAheadController builds the law by this name
 
 
+class RelayReachController(RelayAheadController):
+    """``relay-ahead`` whose jammed follower keeps the formation's nearest other slot (the
+    leader's included) within ``d_c - laws.KEEP_MARGIN`` (ours, issue 14;
+    :func:`resform.control.laws.reach_slot_target`): from the geometry every follower
+    knows, so it acts from the first jammed step and needs no sensed neighbour. A
+    formation whose every slot has another within reach is never moved: there it is
+    ``relay-ahead``, command for command.
+    """
+
+    name = "relay-reach"  # RelayAheadController builds the law by this name
+
+
 CLASSICAL = {
     "displacement": DisplacementController,
     "distance": DistanceController,
@@ -342,4 +354,5 @@ CLASSICAL = {
     "relay-sensed": RelaySensedController,
     "relay-ahead": RelayAheadController,
     "relay-keep": RelayKeepController,
+    "relay-reach": RelayReachController,
 }

@@ -20,7 +20,8 @@ memory), ``relay-displacement`` (memory plus estimates relayed by neighbours),
 ``relay-ahead`` (``relay-sensed`` flown on the state it predicts for the step its
 command acts, through a measurement and a command delay: :func:`predict_ahead`) and
 ``relay-keep`` (``relay-ahead`` whose jammed follower keeps its nearest sensed neighbour
-in range: :func:`keep_neighbour_target`).
+in range: :func:`keep_neighbour_target`) and ``relay-reach`` (the same for the
+formation's nearest slot, from the geometry alone: :func:`reach_slot_target`).
 
 Shapes: B environments (1 in flight), F followers; every array ``[B, F, 3]``.
 """
@@ -175,6 +176,39 @@ def keep_neighbour_target(meas: Measurements, mem: memory.LeaderMemory,
     return xp.where(acts[..., None], target, meas.offsets + xp.zeros_like(target))
 
 
+def reach_slot_target(meas: Measurements, mem: memory.LeaderMemory,
+                      keep_range: float) -> Array:
+    """The slots a jammed follower flies to so that the nearest other slot of the formation
+    stays within ``keep_range`` of it (ours, issue 14): whoever holds that slot (or the
+    leader, whose slot is the origin) is then in sensing range and relays the estimate.
+
+    From the formation alone (``meas.offsets``: every follower's slot ``p*_1i``): for
+    follower i with ``s`` the nearest other slot, leader included, the target is ``s + q
+    min(1, keep_range / |q|)``, ``q = p*_1i - s``. It applies to a follower with its link
+    down, an estimate known and the leader not sensed; every other follower keeps its
+    slot. A formation whose every slot has another within ``keep_range`` is never moved.
+
+    Shapes: ``meas.offsets`` ``[F, 3]`` (or ``[B, F, 3]``); ``mem.rel`` ``[B, F, 3]``;
+    returns ``[B, F, 3]``.
+    """
+    xp = array_namespace(mem.rel)
+    own = meas.offsets + xp.zeros_like(mem.rel)  # [B, F, 3]
+    B, F, _ = own.shape
+    slots = xp.concat([xp.zeros_like(own[:, :1]), own], axis=1)  # [B, N, 3], leader first
+    gap = xp.linalg.vector_norm(own[:, :, None, :] - slots[:, None, :, :], axis=-1)  # [B, F, N]
+    me = xp.arange(1, F + 1)[:, None] == xp.arange(F + 1)[None, :]  # [F, N]: own slot
+    gap = xp.where(me, xp.full_like(gap, math.inf), gap)
+    nearest = xp.argmin(gap, axis=-1)[..., None]  # [B, F, 1]
+    s = xp.take_along_axis(slots[:, None, :, :], xp.broadcast_to(nearest[..., None],
+                                                                 (B, F, 1, 3)), axis=2)[:, :, 0]
+    q = own - s
+    n = xp.linalg.vector_norm(q, axis=-1, keepdims=True)
+    target = s + q * xp.clip(keep_range / xp.clip(n, min=1e-12), max=1.0)
+    sees_leader = xp.any(meas.nbr_mask & (meas.nbr_index == 0), axis=-1)
+    acts = ~meas.link_up & ~sees_leader & mem.known
+    return xp.where(acts[..., None], target, own)
+
+
 @dataclass(frozen=True)
 class LawSpec:
     """One learning-free law: its memory (``None``, ``"own"`` or ``"relay"``, as
@@ -183,13 +217,15 @@ class LawSpec:
     (:data:`resform.simulation.memory.TRUSTS`); ``ahead``: whether it flies on the state
     predicted for the step its command acts (:func:`predict_ahead`); ``keep``: whether a
     jammed follower keeps its nearest sensed neighbour in range
-    (:func:`keep_neighbour_target`)."""
+    (:func:`keep_neighbour_target`); ``reach``: whether it keeps the formation's nearest
+    slot within reach (:func:`reach_slot_target`)."""
 
     memory: str | None
     critical: bool = False
     trust: str = "link"
     ahead: bool = False
     keep: bool = False
+    reach: bool = False
 
 
 #: The laws :class:`MemoryLaw` runs (``resform fly`` with ``policy.source`` one of them).
@@ -201,6 +237,7 @@ LAWS: dict[str, LawSpec] = {
     "relay-sensed": LawSpec("relay", critical=True, trust="sensed"),
     "relay-ahead": LawSpec("relay", critical=True, trust="sensed", ahead=True),
     "relay-keep": LawSpec("relay", critical=True, trust="sensed", ahead=True, keep=True),
+    "relay-reach": LawSpec("relay", critical=True, trust="sensed", ahead=True, reach=True),
 }
 
 
@@ -219,9 +256,10 @@ class MemoryLaw:
     velocity is the predicted one, not the measured). ``ahead_steps = 0``: the law
     without prediction, exactly.
 
-    A law with ``spec.keep`` needs ``comm_range``, the neighbour sensing range d_c (m): its
-    jammed followers keep their nearest sensed neighbour within ``comm_range -
-    KEEP_MARGIN`` (:func:`keep_neighbour_target`).
+    A law with ``spec.keep`` or ``spec.reach`` needs ``comm_range``, the neighbour sensing
+    range d_c (m): its jammed followers keep their nearest sensed neighbour
+    (:func:`keep_neighbour_target`), or the formation's nearest slot
+    (:func:`reach_slot_target`), within ``comm_range - KEEP_MARGIN``.
     """
 
     def __init__(self, name: str, tau: float, dt: float, kp: float | None = None,
@@ -242,7 +280,7 @@ class MemoryLaw:
                              f"{' or more' if self.spec.ahead else ''}, not {ahead_steps!r}")
         self.ahead_steps, self.v_max, self.accel_max = int(ahead_steps), v_max, accel_max
         self.keep_range: float | None = None
-        if self.spec.keep:
+        if self.spec.keep or self.spec.reach:
             if comm_range is None or not KEEP_MARGIN < comm_range < math.inf:
                 raise ValueError(f"law {name}: comm_range (the sensing range d_c, m) must be "
                                  f"finite and above {KEEP_MARGIN} m, not {comm_range!r}")
@@ -274,8 +312,10 @@ class MemoryLaw:
                                      self.dt)
             acc = mem.acc
             meas = meas._replace(ego_vel=ego)
-        if self.keep_range is not None:
+        if self.spec.keep:
             meas = meas._replace(offsets=keep_neighbour_target(meas, mem, self.keep_range))
+        elif self.spec.reach:
+            meas = meas._replace(offsets=reach_slot_target(meas, mem, self.keep_range))
         return acceleration_on_memory(meas, mem, self.kp, self.kv, acc,
                                       linked_on_link=self.spec.trust == "link"), ego
 

@@ -104,8 +104,9 @@ def add_deployment_commands(sub: argparse._SubParsersAction) -> None:
                    help="run poses, observations, policy and safety; send nothing to drones")
     f.add_argument("--duration", type=float, help="mission seconds (overrides mission.duration)")
     f.add_argument("--policy", help="override policy.source (shipped name, directory, .onnx, "
-                   "or a learning-free law: relay-keep | relay-ahead | relay-sensed | "
-                   "relay-reference | relay-displacement | pred-displacement | displacement)")
+                   "or a learning-free law: relay-reach | relay-keep | relay-ahead | "
+                   "relay-sensed | relay-reference | relay-displacement | pred-displacement | "
+                   "displacement)")
     f.add_argument("--log", help="log path (default: the config's log pattern)")
     f.add_argument("--no-keys", action="store_true",
                    help="do not read 'l'/'e' + Enter from the terminal")

@@ -259,7 +259,7 @@ ESTIMATOR_VARIANTS: dict[str, str] = {"est-gat": "gat", "est-entity": "entity",
 #: Learning-free rows (one evaluation, no training seeds).
 CLASSICAL_VARIANTS: tuple[str, ...] = ("nbr-displacement", "pred-displacement",
                                         "relay-displacement", "relay-reference",
-                                        "relay-sensed", "relay-ahead", "relay-keep")
+                                        "relay-sensed", "relay-ahead", "relay-keep", "relay-reach")
 ALL_VARIANTS = (*VARIANTS, *ESTIMATOR_VARIANTS, *CLASSICAL_VARIANTS)
 
 #: The rollout layout of every variant: the trainers' defaults (PPO: the paper's
