@@ -175,8 +175,8 @@ class LawPolicy:
 
 def load_flight_policy(cfg: FlightConfig) -> OnnxPolicy | LawPolicy:
     """The policy a flight config names: a law of :data:`~resform.control.laws.LAWS`
-    (``control.law_tau``, ticked at ``control.control_hz``; ``relay-ahead`` and
-    ``relay-keep`` predict ``control.law_latency`` ahead, ``relay-keep`` keeps its
+    (``control.law_tau``, ticked at ``control.control_hz``; ``relay-ahead``, ``relay-keep``
+    and ``relay-reach`` predict ``control.law_latency`` ahead, the last two keep a
     neighbour inside ``formation.comm_range``) or an ONNX policy
     (:func:`resolve_policy_onnx`; a ``law`` input, too, takes ``control.law_tau``)."""
     if cfg.policy.source in LAWS:
