@@ -281,9 +281,10 @@ class RelayAheadController(RelaySensedController):
     """``relay-sensed`` flown on the state it predicts for the step its command acts (ours,
     issue 14's delays): a Smith predictor over the scenario's measurement delay plus its
     command delay (``sensing.delay + actuation.delay`` steps), with the follower's own
-    velocity loop under the commands it gave and the leader's constant turn rate
-    (:func:`resform.control.laws.predict_ahead`). The memory, the relay and the spoofing
-    flags stay those of the measurement, as ``relay-sensed``'s. With neither delay it is
+    velocity loop under the commands it gave, and the leader's turn rate and the
+    along-track part of its acceleration (:func:`resform.control.laws.predict_ahead`).
+    The memory, the relay and the spoofing flags stay those of the measurement, as
+    ``relay-sensed``'s. With neither delay it is
     ``relay-sensed``, exactly. The prediction is the point mass's velocity loop: with the
     rigid-body model it is approximate (its attitude lag is not in it), and a command rate
     limit (``actuation.rate_limit``) is not modelled.
