@@ -195,7 +195,7 @@ class PredictiveDisplacementController(AccelerationController):
         super().__init__(scenario, kp, kv)
         self.dt = scenario.dt
         self.law = laws.MemoryLaw(self.name, self.tau, self.dt, kp=self.kp, kv=self.kv,
-                                  comm_range=scenario.comm_range)  # used by relay-keep only
+                                  comm_range=scenario.comm_range)  # a keeping law's reach
 
     @property
     def memory(self) -> memory.LeaderMemory | None:
@@ -298,7 +298,7 @@ class RelayAheadController(RelaySensedController):
         self.law = laws.MemoryLaw(self.name, self.tau, self.dt, kp=self.kp, kv=self.kv,
                                   ahead_steps=scenario.sensing.delay + scenario.actuation.delay,
                                   v_max=self.v_max, accel_max=scenario.dynamics.accel_max,
-                                  comm_range=scenario.comm_range)  # used by relay-keep only
+                                  comm_range=scenario.comm_range)  # a keeping law's reach
 
     def _command(self, meas: Measurements) -> torch.Tensor:
         v_cmd = self.law.velocity_command(meas)

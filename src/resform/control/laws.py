@@ -141,6 +141,23 @@ def predict_ahead(mem: memory.LeaderMemory, ego_vel: Array, commands: list[Array
 KEEP_MARGIN = 0.02
 
 
+def _within_reach(anchor: Array, own: Array, keep_range: float, acts: Array) -> Array:
+    """``anchor + q min(1, keep_range / |q|)``, ``q = own - anchor``, where ``acts``; else
+    ``own``: the nearest point to the slot ``own`` within ``keep_range`` of ``anchor``.
+    Shapes: ``anchor``, ``own`` ``[B, F, 3]``; ``acts`` ``[B, F]``."""
+    xp = array_namespace(own)
+    q = own - anchor
+    n = xp.linalg.vector_norm(q, axis=-1, keepdims=True)
+    target = anchor + q * xp.clip(keep_range / xp.clip(n, min=1e-12), max=1.0)
+    return xp.where(acts[..., None], target, own)
+
+
+def _sees_leader(meas: Measurements) -> Array:
+    """``[B, F]``: the followers with the leader in their neighbour buffer."""
+    xp = array_namespace(meas.nbr_mask)
+    return xp.any(meas.nbr_mask & (meas.nbr_index == 0), axis=-1)
+
+
 def keep_neighbour_target(meas: Measurements, mem: memory.LeaderMemory,
                           keep_range: float) -> Array:
     """The slots a jammed follower flies to so that it keeps its nearest sensed neighbour
@@ -162,18 +179,14 @@ def keep_neighbour_target(meas: Measurements, mem: memory.LeaderMemory,
     xp = array_namespace(mem.rel)
     B, F, M = meas.nbr_mask.shape
     follower = meas.nbr_mask & (meas.nbr_index > 0)
-    sees_leader = xp.any(meas.nbr_mask & (meas.nbr_index == 0), axis=-1)
     dist = xp.where(follower, xp.linalg.vector_norm(meas.nbr_rel, axis=-1),
                     xp.full_like(meas.nbr_rel[..., 0], math.inf))
     nearest = xp.argmin(dist, axis=-1)[..., None]  # [B, F, 1]
     rel_ij = xp.take_along_axis(meas.nbr_rel, xp.broadcast_to(nearest[..., None], (B, F, 1, 3)),
                                 axis=2)[:, :, 0, :]
-    nbr = mem.rel + rel_ij
-    q = meas.offsets - nbr
-    n = xp.linalg.vector_norm(q, axis=-1, keepdims=True)
-    target = nbr + q * xp.clip(keep_range / xp.clip(n, min=1e-12), max=1.0)
-    acts = xp.any(follower, axis=-1) & ~meas.link_up & ~sees_leader & mem.known
-    return xp.where(acts[..., None], target, meas.offsets + xp.zeros_like(target))
+    acts = xp.any(follower, axis=-1) & ~meas.link_up & ~_sees_leader(meas) & mem.known
+    return _within_reach(mem.rel + rel_ij, meas.offsets + xp.zeros_like(mem.rel), keep_range,
+                         acts)
 
 
 def reach_slot_target(meas: Measurements, mem: memory.LeaderMemory,
@@ -201,12 +214,11 @@ def reach_slot_target(meas: Measurements, mem: memory.LeaderMemory,
     nearest = xp.argmin(gap, axis=-1)[..., None]  # [B, F, 1]
     s = xp.take_along_axis(slots[:, None, :, :], xp.broadcast_to(nearest[..., None],
                                                                  (B, F, 1, 3)), axis=2)[:, :, 0]
-    q = own - s
-    n = xp.linalg.vector_norm(q, axis=-1, keepdims=True)
-    target = s + q * xp.clip(keep_range / xp.clip(n, min=1e-12), max=1.0)
-    sees_leader = xp.any(meas.nbr_mask & (meas.nbr_index == 0), axis=-1)
-    acts = ~meas.link_up & ~sees_leader & mem.known
-    return xp.where(acts[..., None], target, own)
+    return _within_reach(s, own, keep_range, ~meas.link_up & ~_sees_leader(meas) & mem.known)
+
+
+#: What a keeping law keeps within reach of its jammed followers -> their target slots.
+KEEPS = {"neighbour": keep_neighbour_target, "slot": reach_slot_target}
 
 
 @dataclass(frozen=True)
@@ -215,17 +227,15 @@ class LawSpec:
     :data:`resform.simulation.memory.MEMORY_SOURCES`), whether its gains are the
     critically damped ones (else the paper's), and what its relay trusts first
     (:data:`resform.simulation.memory.TRUSTS`); ``ahead``: whether it flies on the state
-    predicted for the step its command acts (:func:`predict_ahead`); ``keep``: whether a
-    jammed follower keeps its nearest sensed neighbour in range
-    (:func:`keep_neighbour_target`); ``reach``: whether it keeps the formation's nearest
-    slot within reach (:func:`reach_slot_target`)."""
+    predicted for the step its command acts (:func:`predict_ahead`); ``keep``: what a
+    jammed follower keeps within reach, if anything (:data:`KEEPS`: its nearest sensed
+    ``"neighbour"`` or the formation's nearest ``"slot"``)."""
 
     memory: str | None
     critical: bool = False
     trust: str = "link"
     ahead: bool = False
-    keep: bool = False
-    reach: bool = False
+    keep: str | None = None
 
 
 #: The laws :class:`MemoryLaw` runs (``resform fly`` with ``policy.source`` one of them).
@@ -236,8 +246,8 @@ LAWS: dict[str, LawSpec] = {
     "relay-reference": LawSpec("relay", critical=True),
     "relay-sensed": LawSpec("relay", critical=True, trust="sensed"),
     "relay-ahead": LawSpec("relay", critical=True, trust="sensed", ahead=True),
-    "relay-keep": LawSpec("relay", critical=True, trust="sensed", ahead=True, keep=True),
-    "relay-reach": LawSpec("relay", critical=True, trust="sensed", ahead=True, reach=True),
+    "relay-keep": LawSpec("relay", critical=True, trust="sensed", ahead=True, keep="neighbour"),
+    "relay-reach": LawSpec("relay", critical=True, trust="sensed", ahead=True, keep="slot"),
 }
 
 
@@ -256,10 +266,10 @@ class MemoryLaw:
     velocity is the predicted one, not the measured). ``ahead_steps = 0``: the law
     without prediction, exactly.
 
-    A law with ``spec.keep`` or ``spec.reach`` needs ``comm_range``, the neighbour sensing
-    range d_c (m): its jammed followers keep their nearest sensed neighbour
-    (:func:`keep_neighbour_target`), or the formation's nearest slot
-    (:func:`reach_slot_target`), within ``comm_range - KEEP_MARGIN``.
+    A law with ``spec.keep`` needs ``comm_range``, the neighbour sensing range d_c (m): its
+    jammed followers keep their nearest sensed neighbour (:func:`keep_neighbour_target`)
+    or the formation's nearest slot (:func:`reach_slot_target`) within ``comm_range -
+    KEEP_MARGIN``.
     """
 
     def __init__(self, name: str, tau: float, dt: float, kp: float | None = None,
@@ -280,7 +290,7 @@ class MemoryLaw:
                              f"{' or more' if self.spec.ahead else ''}, not {ahead_steps!r}")
         self.ahead_steps, self.v_max, self.accel_max = int(ahead_steps), v_max, accel_max
         self.keep_range: float | None = None
-        if self.spec.keep or self.spec.reach:
+        if self.spec.keep is not None:
             if comm_range is None or not KEEP_MARGIN < comm_range < math.inf:
                 raise ValueError(f"law {name}: comm_range (the sensing range d_c, m) must be "
                                  f"finite and above {KEEP_MARGIN} m, not {comm_range!r}")
@@ -312,10 +322,8 @@ class MemoryLaw:
                                      self.dt)
             acc = mem.acc
             meas = meas._replace(ego_vel=ego)
-        if self.spec.keep:
-            meas = meas._replace(offsets=keep_neighbour_target(meas, mem, self.keep_range))
-        elif self.spec.reach:
-            meas = meas._replace(offsets=reach_slot_target(meas, mem, self.keep_range))
+        if self.spec.keep is not None:
+            meas = meas._replace(offsets=KEEPS[self.spec.keep](meas, mem, self.keep_range))
         return acceleration_on_memory(meas, mem, self.kp, self.kv, acc,
                                       linked_on_link=self.spec.trust == "link"), ego
 

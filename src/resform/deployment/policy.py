@@ -145,8 +145,8 @@ class LawPolicy:
     ``ahead_steps``: the ticks ``relay-ahead`` predicts (``control.law_latency``), its
     remembered commands unlimited (the runtime's own limits rarely bind in formation);
     ``n_max``: the neighbours sensed (the simulator's default buffer); ``comm_range``: the
-    sensing range d_c (``formation.comm_range``), which ``relay-keep`` keeps its
-    neighbour inside.
+    sensing range d_c (``formation.comm_range``), which ``relay-keep`` and ``relay-reach``
+    keep a neighbour inside.
     """
 
     n_max = 6
