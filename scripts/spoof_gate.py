@@ -1,0 +1,132 @@
+"""Spoofing without a sensed leader: what perfect detection would buy, and an innovation gate.
+
+A measurement, not a controller of the package (``docs/design.md``, "Spoofing where no
+follower senses the leader"). Three parts, each printing e_f (m) per scenario:
+
+* ``oracle``: ``relay-ahead`` on the matrix's spoof cells as it is, and with every spoofed
+  link handed to it as jammed, using the simulator's own spoof flag (no controller can
+  know it: the best any detector could do with this law behind it);
+* ``validation`` / ``cells``: ``relay-ahead`` behind an *innovation gate*: a follower whose
+  link was up the step before rejects a link sample farther than ``SPOOF_THRESHOLD``
+  (0.3 m) from its own prediction (its last accepted estimate, relayed as ``relay-ahead``
+  relays and dead-reckoned one step), for at most ``SPOOF_HORIZON`` (10 s) in a row.
+  ``--mode jam`` hands a rejected link to the law as jammed (its memory carries it);
+  ``--mode replace`` keeps the link up with the prediction's position and velocity.
+  Both constants are the spoof guard's, chosen on the validation set earlier; nothing
+  here is fitted.
+
+    python scripts/spoof_gate.py oracle
+    python scripts/spoof_gate.py validation --mode jam
+    python scripts/spoof_gate.py cells --mode jam [--axes spoof-bias,spoof-ramp,...]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+from array_api_compat import array_namespace
+
+from resform.control.spoofing import SPOOF_HORIZON, SPOOF_THRESHOLD, as_jammed
+from resform.evaluation.compare import VALIDATION_SCENARIOS, VALIDATION_SEED
+from resform.evaluation.controllers import make_controller
+from resform.evaluation.robustness import build_cells
+from resform.evaluation.rollout import Simulator, run_episodes
+from resform.simulation import memory
+from resform.simulation.observation import policy_observation
+from resform.simulation.scenario import load_scenario, validate_scenario_dict
+
+SPOOF_AXES = "spoof-bias,spoof-ramp,spoof-replay"
+
+
+class InnovationGate:
+    """``inner`` behind the gate of the module docstring; ``suspected`` [B, F] as the
+    spoof guard reports it."""
+
+    def __init__(self, inner, dt: float, mode: str) -> None:
+        self.inner, self.dt, self.mode = inner, dt, mode
+        self.reset()
+
+    def reset(self) -> None:
+        if hasattr(self.inner, "reset"):
+            self.inner.reset()
+        self.mem = self.prev = self.since = self.suspected = None
+
+    def __call__(self, meas, obs=None):
+        xp = array_namespace(meas.ego_vel)
+        if self.mem is None or self.mem.rel.shape != meas.leader_rel.shape:
+            self.mem, self.prev = None, xp.zeros_like(meas.link_up)
+            self.since = xp.zeros(meas.link_up.shape, dtype=meas.ego_vel.dtype)
+        pred = memory.update(self.mem, as_jammed(meas, ~xp.zeros_like(meas.link_up)), self.dt)
+        gap = xp.linalg.vector_norm(meas.leader_rel - pred.rel, axis=-1)
+        flag = (meas.link_up & self.prev & pred.known & (gap > SPOOF_THRESHOLD)
+                & (self.since < SPOOF_HORIZON))
+        self.since = xp.where(flag, self.since + self.dt, xp.zeros_like(self.since))
+        if self.mode == "jam":
+            gated = as_jammed(meas, flag)
+        else:
+            f3 = flag[..., None]
+            gated = meas._replace(leader_rel=xp.where(f3, pred.rel, meas.leader_rel),
+                                  leader_vel=xp.where(f3, pred.vel, meas.leader_vel))
+        self.mem = memory.relay(memory.update(self.mem, gated, self.dt), gated, trust="sensed")
+        self.prev, self.suspected = meas.link_up, flag
+        return self.inner(gated, policy_observation(gated))
+
+
+def _cell_scenarios(axes: str):
+    return [(c.name, validate_scenario_dict(c.scenario, name=c.scenario["name"]))
+            for c in build_cells(axes.split(","))]
+
+
+def _ef(scen, seed: int, gate: str | None) -> float:
+    ctrl = make_controller("relay-ahead", scen, None)
+    if gate is not None:
+        ctrl = InnovationGate(ctrl, scen.dt, gate)
+    return run_episodes(scen, ctrl, "relay-ahead", episodes=10, seed=seed).summary()[
+        "formation_error"]
+
+
+def _oracle_ef(scen, seed: int) -> float:
+    ctrl = make_controller("relay-ahead", scen, None)
+    sim = Simulator(scen, seed=seed)
+    out = sim.reset(10)
+    ctrl.reset()
+    spoofed = out.metrics["spoofed"]
+    errors = []
+    for _ in range(scen.episode_steps):
+        meas = as_jammed(out.meas, spoofed)  # the simulator's flag for this observation
+        out = sim.step(out.state, ctrl(meas, policy_observation(meas)))
+        spoofed = out.metrics["spoofed"]
+        errors.append(out.metrics["formation_error"].numpy())
+    return float(np.mean(errors))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("part", choices=("oracle", "validation", "cells"))
+    ap.add_argument("--mode", choices=("jam", "replace"), default="jam")
+    ap.add_argument("--axes", default=SPOOF_AXES)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    if args.part == "oracle":
+        for name, scen in _cell_scenarios(args.axes):
+            print(f"{name:24s} relay-ahead {_ef(scen, 0, None):.4f}  "
+                  f"spoofed links as jammed {_oracle_ef(scen, 0):.4f}", flush=True)
+    elif args.part == "validation":
+        plain, gated = [], []
+        for v in VALIDATION_SCENARIOS:
+            scen = load_scenario(v)
+            plain.append(_ef(scen, VALIDATION_SEED, None))
+            gated.append(_ef(scen, VALIDATION_SEED, args.mode))
+            print(f"{v:8s} relay-ahead {plain[-1]:.4f}  gate ({args.mode}) {gated[-1]:.4f}",
+                  flush=True)
+        print(f"validation mean: relay-ahead {np.mean(plain):.4f}  gate {np.mean(gated):.4f}")
+    else:
+        for name, scen in _cell_scenarios(args.axes):
+            print(f"{name:24s} relay-ahead {_ef(scen, 0, None):.4f}  "
+                  f"gate ({args.mode}) {_ef(scen, 0, args.mode):.4f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
