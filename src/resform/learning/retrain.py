@@ -29,11 +29,13 @@ def shipped_configs() -> dict[str, TrainConfig]:
     """The configurations of the shipped ``gat``, ``ppo`` (attention-free) and ``sac``."""
     # All three learn on the same scenario: the paper's pool plus randomly oriented copies
     # of it (train-tilt30, docs/scenarios.md), so that none of them meets vertical motion
-    # first on the unseen 3D lemniscate. Both PPO learners share the exploration schedule
-    # (std_final, docs/design.md); the GAT is the link estimator of docs/design.md.
+    # first on the unseen 3D lemniscate. The GAT is the link estimator of docs/design.md at
+    # the grid point resform compare's four-point grid selected on the validation set
+    # (docs/design.md, "The tuning grid at last"); the PPO is still at the grid point the
+    # GAT had before.
     return {
         "gat": PPOConfig(encoder="gat", scenario="train-tilt30", fuse="estimate",
-                         aux_coef=1.0, std_final=0.05),
+                         aux_coef=1.0, lr=1e-3, std_final=0.1),
         "ppo": PPOConfig(encoder="flatten", scenario="train-tilt30", std_final=0.05),
         # 10 updates of 1024 per 10 agent-steps cost ~5 ms per agent-step on 2 cores:
         # 3 M steps would take about 4 h per seed, so the SAC baseline trains 100 k.
