@@ -31,12 +31,12 @@ def shipped_configs() -> dict[str, TrainConfig]:
     # of it (train-tilt30, docs/scenarios.md), so that none of them meets vertical motion
     # first on the unseen 3D lemniscate. The GAT is the link estimator of docs/design.md at
     # the grid point resform compare's four-point grid selected on the validation set
-    # (docs/design.md, "The tuning grid at last"); the PPO is still at the grid point the
-    # GAT had before.
+    # (docs/design.md, "The tuning grid at last"), and the attention-free PPO at its own
+    # selected point (lr 3e-4 as before, std_final 0.1).
     return {
         "gat": PPOConfig(encoder="gat", scenario="train-tilt30", fuse="estimate",
                          aux_coef=1.0, lr=1e-3, std_final=0.1),
-        "ppo": PPOConfig(encoder="flatten", scenario="train-tilt30", std_final=0.05),
+        "ppo": PPOConfig(encoder="flatten", scenario="train-tilt30", std_final=0.1),
         # 10 updates of 1024 per 10 agent-steps cost ~5 ms per agent-step on 2 cores:
         # 3 M steps would take about 4 h per seed, so the SAC baseline trains 100 k.
         "sac": SACConfig(encoder="flatten", total_steps=100_000, scenario="train-tilt30",
