@@ -194,3 +194,28 @@ def test_sigkill_leaves_no_corrupt_checkpoint(tiny, tmp_path):
     for ck in ckpts:  # every complete-looking checkpoint loads
         load_policy_file(ck / "policy.safetensors")
     resume_run(run, stop_after=0, progress=False)
+
+
+def test_train_log_has_no_non_finite_cell(tiny, tmp_path):
+    """A metric that does not exist yet (no finished episode) or here (no auxiliary loss)
+    is an empty cell, never ``nan``; a diverged metric stops the run, naming the field,
+    before anything is written."""
+    import csv
+    import math
+
+    from resform.learning.runs import NO_EPISODE_YET, NonFiniteMetricError, RunLog
+
+    run = tmp_path / "run"
+    train_ppo(_ppo_cfg(tiny, 192), run)  # 2 updates, no auxiliary loss
+    rows = list(csv.DictReader((run / "train_log.csv").open()))
+    assert rows and all(r["loss_aux"] == "" for r in rows)
+    for r in rows:
+        for k, v in r.items():
+            assert v == "" or math.isfinite(float(v)), (k, v)
+    (tmp_path / "other").mkdir()
+    log = RunLog(tmp_path / "other", ["update", "steps", "loss_policy", "episode_return"], 0)
+    log.write({"update": 1, "steps": 96, "loss_policy": 0.5, **NO_EPISODE_YET})
+    with pytest.raises(NonFiniteMetricError, match="loss_policy = nan at update 2"):
+        log.write({"update": 2, "steps": 192, "loss_policy": float("nan")})
+    lines = (tmp_path / "other" / "train_log.csv").read_text().splitlines()
+    assert lines == ["update,steps,loss_policy,episode_return", "1,96,0.5,"]

@@ -69,6 +69,7 @@ from resform.learning.runs import (
     NO_EPISODE_YET,
     RunLog,
     checkpoint_updates,
+    fmt_metric,
     restore_rollout_state,
     resume_from_latest,
     rollout_state_tensors,
@@ -546,7 +547,7 @@ class Trainer:
                 for k in ("policy", "value", "entropy", "approx_kl", "clip_frac"):
                     stats[k].append(float(getattr(loss, k).detach()))
         names = {"policy": "loss_policy", "value": "loss_value", "aux": "loss_aux"}
-        out = {names.get(k, k): sum(v) / len(v) if v else float("nan")
+        out = {names.get(k, k): sum(v) / len(v) if v else None  # None: no such loss here
                for k, v in stats.items()}
         out.update(lr=lr, clip_eps=clip, beta=beta,
                    std=float(self.exploration_log_std().detach().exp().mean()))
@@ -749,7 +750,7 @@ def train_ppo(cfg: PPOConfig, out_dir: str | Path, resume: bool = False,
         if tr.update % cfg.log_every == 0 or tr.update == tr.n_updates:
             log.write(row)
         bar.update(tr.update_size)
-        bar.set_postfix(ret=f"{row['episode_return']:.3f}", e_f=f"{row['formation_error']:.3f}",
+        bar.set_postfix(ret=fmt_metric(row["episode_return"]), e_f=f"{row['formation_error']:.3f}",
                         jam=f"{row['jammed_fraction']:.2f}")
         if on_update is not None:
             on_update(row)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -141,6 +142,16 @@ class RunLog:
                 w.writerows(keep)
 
     def write(self, row: dict[str, Any]) -> None:
+        """Append one row. ``None`` is a metric that does not exist yet or here (no episode
+        has finished; no auxiliary loss): an empty cell, no TensorBoard scalar. A NaN or an
+        infinity is a diverged run: :class:`NonFiniteMetricError` naming the field, before
+        anything is written (the last checkpoint stays the run's state)."""
+        bad = [k for k, v in row.items() if isinstance(v, float) and not math.isfinite(v)]
+        if bad:
+            raise NonFiniteMetricError(
+                f"{self.path}: {', '.join(f'{k} = {row[k]}' for k in bad)} at update "
+                f"{row.get('update')} (steps {row.get('steps')}): the run diverged; nothing "
+                "was logged for it, and its last checkpoint is kept")
         new = not self.path.is_file()
         with self.path.open("a", newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=self.fields, extrasaction="ignore")
@@ -149,7 +160,7 @@ class RunLog:
             w.writerow(row)
         if self._tb is not None:
             for k, v in row.items():
-                if k not in ("update", "steps"):
+                if k not in ("update", "steps") and v is not None:
                     self._tb.add_scalar(k, v, row["steps"])
 
     def close(self) -> None:
@@ -165,9 +176,19 @@ def _tensorboard(out: Path) -> Any:
     return SummaryWriter(str(out / "tb"))
 
 
-#: The episode columns of a log row before the first episode has finished.
-NO_EPISODE_YET = {"episode_return": float("nan"), "episode_formation_error": float("nan"),
-                  "episode_attacked_fraction": float("nan")}
+def fmt_metric(value: float | None) -> str:
+    """A log value for a progress bar: ``-`` for a metric that does not exist yet."""
+    return "-" if value is None else f"{value:.3f}"
+
+
+class NonFiniteMetricError(ValueError):
+    """A training metric came out NaN or infinite (:meth:`RunLog.write`)."""
+
+
+#: The episode columns of a log row before the first episode has finished (empty cells).
+NO_EPISODE_YET: dict[str, float | None] = {"episode_return": None,
+                                           "episode_formation_error": None,
+                                           "episode_attacked_fraction": None}
 
 
 def rollout_state_tensors(out: StepOutput, ep_return: torch.Tensor, ep_error: torch.Tensor,

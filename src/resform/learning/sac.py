@@ -33,6 +33,7 @@ from resform.learning.runs import (
     NO_EPISODE_YET,
     RunLog,
     checkpoint_updates,
+    fmt_metric,
     restore_rollout_state,
     resume_from_latest,
     rollout_state_tensors,
@@ -338,7 +339,7 @@ def train_sac(cfg: SACConfig, out_dir: str | Path, resume: bool = False,
                    "samples_per_s": round((tr.steps_done - start) / max(wall, 1e-9), 1),
                    **(tr.last_episode or NO_EPISODE_YET), **stats}
             log.write(row)
-            bar.set_postfix(ret=f"{row['episode_return']:.3f}",
+            bar.set_postfix(ret=fmt_metric(row["episode_return"]),
                             e_f=f"{row['formation_error']:.3f}")
         stopping = stop_after is not None and tr.steps_done >= stop_after
         if tr.sim_steps in ck_at or stopping:
