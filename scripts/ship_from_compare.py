@@ -43,8 +43,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--compare", required=True, help="a resform compare --out directory")
     ap.add_argument("--variant", required=True, help="the variant whose pick is shipped")
-    ap.add_argument("--name", required=True, help="shipped name: gat, ppo, sac or "
-                    "est-displacement")
+    ap.add_argument("--name", required=True, help="shipped name: gat, ppo, sac, gat-dr, "
+                    "gat-relay or est-displacement")
     ap.add_argument("--trained-at", help="commit of runs without provenance.json")
     args = ap.parse_args()
     report = json.loads((Path(args.compare) / "compare.json").read_text())

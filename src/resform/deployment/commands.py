@@ -93,7 +93,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 def add_deployment_commands(sub: argparse._SubParsersAction) -> None:
     e = sub.add_parser("export", help="export a policy's mean action to one ONNX file")
     e.add_argument("--policy", required=True,
-                   help="shipped name (gat | ppo | sac), policy directory or training run")
+                   help="shipped name (gat | ppo | sac | gat-dr | gat-relay), policy directory or "
+                   "training run")
     e.add_argument("--out", required=True, help="output .onnx path")
     e.set_defaults(func=_cmd_export)
 
