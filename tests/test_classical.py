@@ -695,3 +695,44 @@ def test_relay_reach_holds_the_edge_and_the_blind_follower_and_is_relay_ahead_el
         assert f2_ahead.max() > 1.0 and f2_reach.max() < bound, (value, f2_ahead, f2_reach)
         assert reach.summary()["collision_rate"] == 0.0
     _same_commands("relay-reach", "relay-ahead", load_scenario("circle"))
+
+
+def test_ahead_backbone_is_the_identity_without_delay_and_relay_ahead_with_one():
+    """Known answers for ``ahead-<name>``: on ``relay-sensed`` with a 3 + 1 step delay it
+    is ``relay-ahead`` step for step (the swap subtracts ``relay-sensed``'s law and adds
+    ``relay-ahead``'s, and remembers the command flown); with no delay the swap returns any
+    action unchanged (a random one here), on torch and on NumPy."""
+    import numpy as np
+
+    from resform.control.classical import AheadController
+    from resform.control.laws import AheadBackbone
+
+    scen = _with_delays("circle", 3, 1)
+    ahead, ref = AheadController(CLASSICAL["relay-sensed"](scen), scen), \
+        CLASSICAL["relay-ahead"](scen)
+    assert ahead.name == "ahead-relay-sensed"
+    sim = Simulator(scen, seed=2)
+    out = sim.reset(2)
+    for _ in range(120):
+        act = ahead(out.meas)
+        torch.testing.assert_close(act, ref(out.meas), atol=1e-6, rtol=0)
+        torch.testing.assert_close(ahead.suspected, ref.suspected)
+        out = sim.step(out.state, act)
+
+    plain = load_scenario("circle")
+    swap_t = AheadBackbone(0.1, plain.dt, 0, plain.dynamics.v_max)
+    swap_n = AheadBackbone(0.1, plain.dt, 0, plain.dynamics.v_max)
+    sim = Simulator(plain, seed=0)
+    out = sim.reset(2)
+    gen = torch.Generator().manual_seed(0)
+    as_np = lambda t: t._replace(**{k: v.numpy() for k, v in t._asdict().items()  # noqa: E731
+                                    if isinstance(v, torch.Tensor)})
+    for _ in range(60):
+        act = torch.rand(2, plain.n_followers, 4, generator=gen) * 2 - 1
+        torch.testing.assert_close(swap_t(act, out.meas), act, atol=1e-6, rtol=0)
+        got = swap_n(act.numpy(), as_np(out.meas))
+        assert isinstance(got, np.ndarray)
+        np.testing.assert_allclose(got, act.numpy(), atol=1e-6)
+        out = sim.step(out.state, act)
+    with pytest.raises(ValueError, match="v_max must be positive"):
+        AheadBackbone(0.1, 0.02, 2, float("inf"))

@@ -628,9 +628,12 @@ def test_nominal_paper_flight_with_relay_keep(rig_factory) -> None:
     assert res.overruns <= 0.05 * res.ticks
 
 
-def _flight_with_command_delay(rig_factory, law, name: str, delay: float):  # noqa: ANN001, ANN202
-    """The paper's nominal mission flown on fakes whose rc commands act ``delay`` s late."""
-    rig = rig_factory(natnet=True, mission={"duration": 9.0}, fake={"command_delay": delay})
+def _flight_with_command_delay(rig_factory, law, name: str, delay: float,  # noqa: ANN001, ANN202
+                               **overrides):
+    """The paper's nominal mission flown on fakes whose rc commands act ``delay`` s late
+    (``overrides``: flight-config sections, e.g. ``control``)."""
+    rig = rig_factory(natnet=True, mission={"duration": 9.0}, fake={"command_delay": delay},
+                      **overrides)
     res = rig.runtime(law, name).run()
     assert res.reason == "completed", res.events
     log = read_flight_log(res.log_path)
@@ -665,6 +668,38 @@ def test_relay_ahead_predicts_through_the_fakes_command_delay(rig_factory) -> No
     res, ahead = _flight_with_command_delay(rig_factory, pol, "relay-ahead", 0.1)
     _, plain = _flight_with_command_delay(
         rig_factory, LawPolicy("relay-sensed", 0.1, 1.0 / 30.0), "relay-sensed", 0.1)
+    assert ahead[1:].mean() < 0.9 * plain[1:].mean(), (ahead, plain)
+    assert res.overruns <= 0.05 * res.ticks
+
+
+def test_gat_dr_predicts_its_law_through_control_law_latency(rig_factory) -> None:
+    """The shipped ``gat-dr`` (``relay-sensed``'s law plus a learned correction) with
+    ``control.law_latency = 0.1`` flies ``relay-ahead``'s law in its place, 3 ticks ahead
+    at 30 Hz (``formation.flies_relay_sensed_law``; ``ahead-gat-dr`` in simulation); a
+    policy on another law, or no latency, is flown as it is. On fakes whose commands act
+    0.1 s late, the linked f3-f5 against the same ``gat-dr`` without the latency set.
+
+    Measured (2026-12-24, 1 flight each, a training beside): linked mean 0.031-0.037 m
+    with the prediction against 0.044-0.049 without (f2 0.036 against 0.047; the
+    undelayed rig: 0.023-0.028). Bound: below 0.9x.
+    """
+    from dataclasses import replace
+
+    from resform.deployment.formation import flies_relay_sensed_law
+    from resform.learning.locate import shipped_policy_names
+
+    if not {"gat-dr", "gat"} <= set(shipped_policy_names()):
+        pytest.skip("the shipped policies gat-dr and gat are not installed")
+    pol = OnnxPolicy(resolve_policy_onnx("gat-dr"))
+    assert flies_relay_sensed_law(pol.metadata)
+    assert not flies_relay_sensed_law(OnnxPolicy(resolve_policy_onnx("gat")).metadata)
+    base = rig_factory(natnet=True).cfg
+    late = base.with_(control=replace(base.control, law_latency=0.1))
+    assert FormationController(late, pol).ahead.ahead_steps == 3
+    assert FormationController(base, pol).ahead is None
+    res, ahead = _flight_with_command_delay(rig_factory, pol, "gat-dr-ahead", 0.1,
+                                            control={"law_latency": 0.1})
+    _, plain = _flight_with_command_delay(rig_factory, pol, "gat-dr", 0.1)
     assert ahead[1:].mean() < 0.9 * plain[1:].mean(), (ahead, plain)
     assert res.overruns <= 0.05 * res.ticks
 

@@ -567,3 +567,39 @@ def test_residual_noise_explores_in_the_correction_s_units():
     assert 0.7 * expected < spread < 1.3 * expected
     with pytest.raises(ValidationError, match="residual_noise"):
         PPOConfig(scenario="circle", residual_noise=True)
+
+
+def test_ahead_gat_dr_keeps_its_correction_and_predicts_its_law_through_a_delay():
+    """``ahead-gat-dr`` (the shipped general policy on ``relay-ahead``'s law): with no
+    delay it is ``gat-dr`` to float rounding; with a 5-step measurement delay on the
+    paper's Circle it removes most of what the delay costs ``gat-dr`` (the robustness
+    cell: 0.0835 against 0.0072 m); a policy that does not fly ``relay-sensed``'s law is
+    refused by name."""
+    from resform.evaluation.controllers import UnknownControllerError, make_controller
+    from resform.evaluation.rollout import run_episodes
+    from resform.learning.policies import shipped_policy_names
+    from resform.simulation.scenario import _to_dict, validate_scenario_dict
+
+    if "gat-dr" not in shipped_policy_names():
+        pytest.skip("the shipped policy gat-dr is not installed")
+    plain = load_scenario("circle")
+    raw = _to_dict(plain)
+    raw["sensing"] = {"delay": 5}
+    raw["episode_steps"] = 300
+    delayed = validate_scenario_dict(raw, name="circle-delayed")
+    ef = {}
+    for name in ("gat-dr", "ahead-gat-dr"):
+        ef[name] = run_episodes(delayed, make_controller(name, delayed), name, 2,
+                                seed=0).summary()["formation_error"]
+    assert ef["ahead-gat-dr"] < ef["gat-dr"] / 3, ef
+    from resform.simulation.core import Simulator
+
+    a, b = make_controller("gat-dr", plain), make_controller("ahead-gat-dr", plain)
+    sim = Simulator(plain, seed=3)
+    out = sim.reset(2)
+    for _ in range(120):
+        act = a(out.meas, out.obs)
+        torch.testing.assert_close(b(out.meas, out.obs), act, atol=1e-5, rtol=0)
+        out = sim.step(out.state, act)
+    with pytest.raises(UnknownControllerError, match="does not fly relay-sensed's law"):
+        make_controller("ahead-gat-relay", plain)

@@ -357,3 +357,35 @@ CLASSICAL = {
     "relay-keep": RelayKeepController,
     "relay-reach": RelayReachController,
 }
+
+
+class AheadController:
+    """``ahead-<name>``: controller ``name``, whose backbone is ``relay-sensed``'s law, flown
+    with ``relay-ahead``'s law in its place (ours, issue 14's delays;
+    :class:`resform.control.laws.AheadBackbone`): the learned correction of a residual
+    policy on ``memory_source = "relay-sensed-law"`` (the shipped ``gat-dr``) kept, its law
+    predicted through the scenario's measurement and command delays (``sensing.delay +
+    actuation.delay`` steps), as ``relay-ahead`` predicts. With neither delay it is
+    ``name``, to float rounding. It reports ``name``'s spoofing flags.
+    """
+
+    def __init__(self, inner: Any, scenario: Scenario) -> None:
+        self.inner = inner
+        self.name = f"ahead-{getattr(inner, 'name', 'policy')}"
+        self.backbone = laws.AheadBackbone(
+            velocity_time_constant(scenario), scenario.dt,
+            scenario.sensing.delay + scenario.actuation.delay, scenario.dynamics.v_max,
+            scenario.dynamics.accel_max)
+        if hasattr(inner, "suspected"):
+            self.suspected: torch.Tensor | None = None
+
+    def reset(self) -> None:
+        if hasattr(self.inner, "reset"):
+            self.inner.reset()
+        self.backbone.reset()
+
+    def __call__(self, meas: Measurements, obs: PolicyObservation | None = None) -> torch.Tensor:
+        act = self.backbone(self.inner(meas, obs), meas)
+        if hasattr(self, "suspected"):
+            self.suspected = self.inner.suspected
+        return act

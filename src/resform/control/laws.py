@@ -344,3 +344,58 @@ class MemoryLaw:
             xp = array_namespace(cmd)
             self.commands = [*self.commands[1:], xp.clip(cmd, min=-self.v_max, max=self.v_max)]
         return cmd
+
+
+class AheadBackbone:
+    """Fly a policy whose backbone is ``relay-sensed``'s law on ``relay-ahead``'s instead:
+    the Smith predictor of :func:`predict_ahead` given to a learned correction.
+
+    A residual policy on ``memory_source = "relay-sensed-law"`` (the shipped ``gat-dr``)
+    acts ``clip(law + correction)``, its law ``relay-sensed``'s on exactly that law's
+    inputs (to about 1e-5). :meth:`__call__` takes that action and returns ::
+
+        clip(action - sensed / v_max + ahead / v_max, -1, 1)    (xyz; yaw untouched)
+
+    with ``sensed`` and ``ahead`` the two laws' velocity commands on the same measurements,
+    each clipped to ``v_max`` per axis as the policy's law is: the correction stays, the
+    law part is predicted ``ahead_steps`` steps past the measurement. ``relay-ahead``
+    remembers the command actually flown (the correction included) for its prediction.
+    With ``ahead_steps = 0`` the two laws are the same law, so the action is returned as
+    it was, to float rounding.
+
+    ``tau``, ``dt``: the law's time constant and the control period (s), the policy's own;
+    ``v_max``: the speed that scales the action (m/s per axis); ``accel_max``: the velocity
+    loop's acceleration limit the prediction assumes.
+
+    Shapes: ``action`` ``[B, F, 4]`` in [-1, 1], measurements of ``B`` x ``F`` followers.
+    """
+
+    def __init__(self, tau: float, dt: float, ahead_steps: int, v_max: float,
+                 accel_max: float = math.inf) -> None:
+        if not 0 < v_max < math.inf:
+            raise ValueError(f"AheadBackbone: v_max must be positive and finite, not {v_max!r}")
+        self.v_max = float(v_max)
+        self.sensed = MemoryLaw("relay-sensed", tau, dt)
+        self.ahead = MemoryLaw("relay-ahead", tau, dt, ahead_steps=ahead_steps,
+                               v_max=self.v_max, accel_max=accel_max)
+
+    @property
+    def ahead_steps(self) -> int:
+        return self.ahead.ahead_steps
+
+    def reset(self) -> None:
+        self.sensed.reset()
+        self.ahead.reset()
+
+    def __call__(self, action: Array, meas: Measurements) -> Array:
+        """The action with its law part predicted ahead; call once per control step (both
+        laws dead-reckon their memories by ``dt``)."""
+        xp = array_namespace(action)
+        v = self.v_max
+        sensed = xp.clip(self.sensed.velocity_command(meas) / v, min=-1.0, max=1.0)
+        ahead = xp.clip(self.ahead.velocity_command(meas) / v, min=-1.0, max=1.0)
+        xyz = xp.clip(action[..., :3] - xp.astype(sensed, action.dtype)
+                      + xp.astype(ahead, action.dtype), min=-1.0, max=1.0)
+        if self.ahead.ahead_steps:  # predict with the command flown, not the law's alone
+            self.ahead.commands[-1] = xp.astype(xyz, self.ahead.commands[-1].dtype) * v
+        return xp.concat([xyz, action[..., 3:]], axis=-1)

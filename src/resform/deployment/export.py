@@ -91,6 +91,9 @@ def export_onnx(policy: str | Path, out: str | Path, opset: int = 18) -> Path:
             "leader_acc": meta.get("leader_acc", "0"),
             "law_refresh": meta.get("law_refresh", "0"),
             "correction": meta.get("correction", "always"),
+            "residual_law": meta.get("residual_law", "displacement") if actor.residual > 0 else "",
+            "residual_source": (meta.get("residual_source", "estimate") if actor.residual > 0
+                                else ""),
             "correction_age": meta.get("correction_age", "1.0"),
             "law_input": str(int(law_input)),
             "law_tau": repr(float(actor.law[0])) if actor.residual > 0 else "",

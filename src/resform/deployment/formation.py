@@ -23,7 +23,11 @@ no clocks, no safety state, so each part is unit-tested alone (``tests/test_flig
   flown (the runtime holds each heading instead). With a learning-free law
   (:class:`~resform.deployment.policy.LawPolicy`, ``policy.source = "relay-reference"``,
   ...) the same measurements go to the law every tick instead, and its velocity command,
-  clipped the same way, is flown.
+  clipped the same way, is flown. An ONNX policy flying ``relay-sensed``'s law plus a
+  learned correction (:func:`flies_relay_sensed_law`: the shipped ``gat-dr``) with
+  ``control.law_latency > 0`` has that law swapped for ``relay-ahead``'s, predicting
+  ``round(law_latency x control_hz)`` ticks ahead
+  (:class:`~resform.control.laws.AheadBackbone`), as ``ahead-gat-dr`` in simulation.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ from typing import Any
 import array_api_compat.numpy as xnp
 import numpy as np
 
+from resform.control.laws import AheadBackbone
 from resform.deployment.errors import FlightError
 from resform.deployment.flight_config import FlightConfig
 from resform.deployment.policy import LawPolicy, OnnxPolicy
@@ -198,6 +203,17 @@ class FormationOutput:
     nbr_mask: np.ndarray
 
 
+def flies_relay_sensed_law(metadata: Mapping[str, str]) -> bool:
+    """Whether an exported policy's action is ``relay-sensed``'s law plus a learned
+    correction (its ONNX metadata: a residual actor on the velocity-reference law fed
+    ``relay-sensed``'s inputs, refreshed every tick, with a ``law`` input), which
+    ``control.law_latency`` may then predict ahead."""
+    return (metadata.get("memory_source") == "relay-sensed-law"
+            and metadata.get("residual_law") == "reference"
+            and metadata.get("residual_source") == "memory"
+            and metadata.get("law_refresh") == "1" and metadata.get("law_input") == "1")
+
+
 class FormationController:
     """Leader law + followers' policy for one tick, from arrays (no I/O, no safety state).
 
@@ -244,6 +260,11 @@ class FormationController:
         # to tick (dead-reckoned over the tick period), as the simulator's controller does.
         self.memory: leader_memory.LeaderMemory | None = None
         self.dt = 1.0 / cfg.control.control_hz
+        # relay-sensed's law in the policy's action, predicted through the rig's latency
+        self.ahead: AheadBackbone | None = None
+        ticks = round(cfg.control.law_latency * cfg.control.control_hz)
+        if self.law is None and ticks > 0 and flies_relay_sensed_law(meta):
+            self.ahead = AheadBackbone(cfg.control.law_tau, self.dt, ticks, policy.v_max)
         self.warm_up()
 
     def warm_up(self, ticks: int = 3) -> None:
@@ -260,6 +281,8 @@ class FormationController:
         self.memory = None
         if self.law is not None:
             self.law.reset()
+        if self.ahead is not None:
+            self.ahead.reset()
 
     def attacked(self, pos: np.ndarray) -> np.ndarray:
         """``[F]`` bool: follower jammed by a virtual attacker (on its measured position)."""
@@ -308,6 +331,8 @@ class FormationController:
             self._held = self.policy(self_obs, self._nbr, self._mask)
         self._calls += 1
         action = self._held
+        if self.ahead is not None:  # every tick: a law_refresh policy is held for one
+            action = self.ahead(action[None].astype(np.float32), meas)[0]
         cmd = np.zeros((self.n, 3))
         cmd[0] = self.leader_command(pos[0], ref_p, ref_v)
         cmd[1:] = clip_velocity(action[:, :3].astype(float) * self.policy.v_max, self.v_max)

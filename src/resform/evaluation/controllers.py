@@ -4,13 +4,16 @@ Classical controllers are built from the scenario; learned ones (``gat``, ``ppo`
 ``sac``) are loaded from a policy directory when the learning package provides them.
 ``guard-<name>`` is any of them behind the spoofing check of
 :mod:`resform.control.spoofing` (``guard-gat``, ``guard-pred-displacement``, ...).
+``ahead-<name>`` flies a controller whose backbone is ``relay-sensed``'s law (the shipped
+``gat-dr``, or ``relay-sensed`` itself) with ``relay-ahead``'s law in its place
+(:class:`resform.control.classical.AheadController`).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from resform.control.classical import CLASSICAL
+from resform.control.classical import CLASSICAL, AheadController, RelaySensedController
 from resform.control.spoofing import SpoofGuard
 from resform.evaluation.rollout import Controller
 from resform.simulation.scenario import Scenario
@@ -27,6 +30,8 @@ EXTRA_CLASSICAL = ("nbr-displacement", "pred-displacement", "relay-displacement"
 ESTIMATOR_NAMES = ("est-displacement",)
 #: ``GUARD + name``: controller ``name`` behind the spoofing guard.
 GUARD = "guard-"
+#: ``AHEAD + name``: controller ``name``, on ``relay-sensed``'s law, on ``relay-ahead``'s.
+AHEAD = "ahead-"
 DISPLAY = {"distance": "Distance", "displacement": "Displacement", "angle": "Angle",
            "nbr-displacement": "Nbr-displacement", "pred-displacement": "Pred-displacement",
            "relay-displacement": "Relay-displacement", "relay-reference": "Relay-reference",
@@ -39,6 +44,23 @@ DISPLAY = {"distance": "Distance", "displacement": "Displacement", "angle": "Ang
 
 class UnknownControllerError(ValueError):
     """The controller name is not known or its weights are not available."""
+
+
+def flies_relay_sensed_law(ctrl: Controller) -> bool:
+    """Whether ``ctrl``'s action is ``relay-sensed``'s law (plus, for a policy, a learned
+    correction) with the scenario's own law constants, so that
+    :class:`~resform.control.classical.AheadController` may swap that law for
+    ``relay-ahead``'s: ``relay-sensed`` itself, or a residual policy on the
+    velocity-reference law fed exactly ``relay-sensed``'s inputs (``memory_source =
+    "relay-sensed-law"``, ``residual_source = "memory"``), refreshed at every step
+    (``law_refresh``) with each scenario's constants (``law_per_scenario``)."""
+    if type(ctrl) is RelaySensedController:
+        return True
+    actor = getattr(ctrl, "actor", None)
+    return (actor is not None and getattr(actor, "residual", 0.0) > 0
+            and getattr(ctrl, "memory_source", "") == "relay-sensed-law"
+            and actor.residual_law == "reference" and actor.residual_source == "memory"
+            and bool(getattr(ctrl, "law_refresh", False)) and ctrl.law is not None)
 
 
 def available_controllers(general: bool = False) -> list[str]:
@@ -59,6 +81,15 @@ def make_controller(name: str, scenario: Scenario, policy_dir: str | Path | None
     """Build controller ``name`` for ``scenario`` (``policy_dir`` for a user's own run)."""
     if name.startswith(GUARD):
         return SpoofGuard(make_controller(name[len(GUARD):], scenario, policy_dir), scenario.dt)
+    if name.startswith(AHEAD):
+        inner = make_controller(name[len(AHEAD):], scenario, policy_dir)
+        if not flies_relay_sensed_law(inner):
+            raise UnknownControllerError(
+                f"controller '{name}': '{name[len(AHEAD):]}' does not fly relay-sensed's law "
+                "(ahead-<name> needs relay-sensed, or a residual policy on memory_source "
+                "'relay-sensed-law' with residual_law 'reference', residual_source 'memory', "
+                "law_refresh and law_per_scenario, such as gat-dr)")
+        return AheadController(inner, scenario)
     if name in CLASSICAL:
         return CLASSICAL[name](scenario)
     if name in ESTIMATOR_NAMES:
@@ -80,4 +111,5 @@ def make_controller(name: str, scenario: Scenario, policy_dir: str | Path | None
     raise UnknownControllerError(
         f"unknown controller '{name}' (known: "
         f"{', '.join(CLASSICAL_NAMES + EXTRA_CLASSICAL + ESTIMATOR_NAMES + LEARNED_NAMES)}, "
-        f"{', '.join(GENERAL_NAMES)}, or {GUARD}<any of them>)")
+        f"{', '.join(GENERAL_NAMES)}, {GUARD}<any of them>, or {AHEAD}gat-dr / "
+        f"{AHEAD}relay-sensed)")
