@@ -219,3 +219,38 @@ def test_train_log_has_no_non_finite_cell(tiny, tmp_path):
         log.write({"update": 2, "steps": 192, "loss_policy": float("nan")})
     lines = (tmp_path / "other" / "train_log.csv").read_text().splitlines()
     assert lines == ["update,steps,loss_policy,episode_return", "1,96,0.5,"]
+
+
+def test_an_inconsistent_or_stray_checkpoint_falls_back_and_nan_weights_are_refused(
+        tiny, tmp_path, capsys):
+    """Known answers for checkpoints that read but do not fit: a newest checkpoint whose
+    resume file lacks the optimiser (a policy file copied over it) is skipped like a
+    truncated one, and the resumed run equals an uninterrupted one; a stray copy
+    ``step_N.bak`` is not a checkpoint; an actor with a NaN weight is refused by name
+    (export and evaluation load it through ``load_actor``)."""
+    from safetensors.torch import save_file
+
+    full, part = tmp_path / "full", tmp_path / "part"
+    train_ppo(_ppo_cfg(tiny, 96 * 4), full, progress=False)
+    train_ppo(_ppo_cfg(tiny, 96 * 4), part, stop_after=96 * 3, progress=False)
+    ckpts = list_checkpoints(part / "checkpoints")
+    assert len(ckpts) >= 2
+    import shutil
+
+    shutil.copytree(ckpts[0], ckpts[0].with_name(ckpts[0].name + ".bak"))
+    assert list_checkpoints(part / "checkpoints") == ckpts
+    newest = ckpts[-1]
+    shutil.copy(newest / "policy.safetensors", newest / "resume.safetensors")
+    resume_run(part, progress=False)
+    assert "unreadable or inconsistent, resumed from" in capsys.readouterr().out
+    a, b = _weights(full), _weights(part)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+    tensors, meta = load_policy_file(full / "final" / "policy.safetensors")
+    key = next(k for k in tensors if k.startswith("actor.") and tensors[k].is_floating_point())
+    tensors[key] = torch.full_like(tensors[key], float("nan"))
+    bad = tmp_path / "nan" / "policy.safetensors"
+    bad.parent.mkdir()
+    save_file(tensors, str(bad), metadata=meta)
+    with pytest.raises(CheckpointError, match=f"non-finite values in the actor's {key[6:]}"):
+        load_actor(bad.parent)

@@ -1099,6 +1099,62 @@ def test_calibrate_rc_recovers_the_fake_gain() -> None:
     assert "land" in fake.received()
 
 
+def test_calibrate_rc_refuses_a_bad_step_before_take_off_and_lands_on_an_error() -> None:
+    """``--step-s`` 0, negative or NaN is refused before anything connects (the fake hears
+    no ``takeoff``); an error once airborne (here the rc link failing mid-step) lands the
+    drone and is raised, where it used to leave it hovering."""
+    from resform.deployment.calibration import calibrate_rc
+
+    cfg = load_flight_config("paper_flight")
+    with TelloSwarmSocket("127.0.0.1", 0, 0) as swarm, FakeTello(
+            IPS[0], 0, state_port=swarm.state_address[1], initial_pose=(0.0, 0.0, 0.0, 0.7),
+            **FAKE) as fake:
+        link = swarm.link(*fake.address, command_timeout=0.5, retries=0, motion_timeout=2.0)
+        src = SimulatedPoseSource({"tello1": fake}, rate_hz=120.0)
+        try:
+            for bad in (0.0, -1.0, float("nan")):
+                with pytest.raises(ValueError, match="--step-s"):
+                    calibrate_rc(cfg, "leader", [40], step_s=bad, link=link, pose_source=src)
+            assert "takeoff" not in fake.received()
+
+            class FailingRc:  # the real link, whose rc channel breaks once airborne
+                def __getattr__(self, name):  # noqa: ANN001, ANN204
+                    return getattr(link, name)
+
+                def send_rc(self, *values):  # noqa: ANN002, ANN202
+                    raise OSError("rc link lost")
+
+            with pytest.raises(OSError, match="rc link lost"):
+                calibrate_rc(cfg, "leader", [40], step_s=1.0, settle_s=0.2, link=FailingRc(),
+                             pose_source=src)
+        finally:
+            src.stop()
+            link.close()
+    got = fake.received()
+    assert "takeoff" in got and "land" in got[got.index("takeoff"):], got
+
+
+
+
+def test_a_non_finite_policy_action_lands_everyone(rig_factory, simple_policy) -> None:
+    """A policy that outputs NaN (diverged weights exported before ``load_actor`` refused
+    them, or a broken ONNX file) is a safety event: every drone lands, logged as
+    ``policy_output``, and the flight does not report ``completed``; the NaN is never sent."""
+
+    class NanPolicy:  # the simple policy's interface, its actions NaN
+        def __getattr__(self, name):  # noqa: ANN001, ANN204
+            return getattr(simple_policy, name)
+
+        def __call__(self, self_obs, nbr_obs, nbr_mask):  # noqa: ANN001, ANN204
+            return np.full((self_obs.shape[0], 4), np.nan, dtype=np.float32)
+
+    rig = rig_factory(natnet=False, mission={"duration": 3.0})
+    res = rig.runtime(NanPolicy(), "nan_policy").run()
+    assert res.reason == "landed:policy_output", res.reason
+    log = read_flight_log(res.log_path)
+    ev = _event(log, "policy_output")
+    assert ev["action"] == "land_all" and "f2" in ev["detail"], ev
+    assert all(np.isfinite(np.asarray(c, dtype=float)).all() for c in log.cmd)
 
 
 def test_sigint_handler_only_counts(rig_factory, simple_policy: OnnxPolicy) -> None:

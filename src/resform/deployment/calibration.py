@@ -71,6 +71,13 @@ def calibrate_rc(cfg: FlightConfig, drone: str, steps: list[int], *, step_s: flo
         raise ValueError(f"axis must be one of {sorted(_RC_AXIS)}, got {axis!r}")
     if not steps or any(not 0 < abs(r) <= 100 for r in steps):
         raise ValueError(f"rc steps must be in 1..100, got {steps}")
+    # checked before anything connects or takes off
+    if not 0.1 <= step_s <= 10.0:  # NaN fails too
+        raise ValueError(f"--step-s (seconds per rc step) must be in 0.1..10, got {step_s!r}")
+    if not 0.0 <= settle_s <= 60.0:
+        raise ValueError(f"settle_s must be in 0..60 s, got {settle_s!r}")
+    if not 1.0 <= rate_hz <= 1000.0:
+        raise ValueError(f"rate_hz must be in 1..1000, got {rate_hz!r}")
     d = next((x for x in cfg.drones if x.name == drone), None)
     if d is None:
         raise ValueError(f"no drone named {drone!r} in the config ({cfg.names})")
@@ -134,14 +141,29 @@ def _fly_steps(cfg: FlightConfig, drone: str, body: str, link: Any, source: Pose
             next_battery = now + 1.0
             safety.check_battery(now, [link.battery(query=False)])
         acted = [ev for ev in safety.events if ev.action != "none"]
-        if acted:
-            link.land()
+        if acted:  # the caller lands the drone
             raise FlightError(f"{drone}: {acted[0].kind} -> {acted[0].action} "
                               f"({acted[0].detail}); landed")
         return tracker.pos[0].copy(), float(tracker.yaw[0]), float(tracker.last_good_t[0])
 
     link.takeoff()
     safety.set_status(0, DroneStatus.FLYING)
+    try:
+        samples = _steps_in_the_air(cfg, link, pose, target, steps, step_s, axis, settle_s,
+                                    period)
+    except BaseException:  # a safety event, an error, Ctrl-C: anything airborne lands
+        link.land()
+        raise
+    link.land()
+    return samples
+
+
+def _steps_in_the_air(cfg: FlightConfig, link: Any, pose: Any, target: np.ndarray,
+                      steps: list[int], step_s: float, axis: str, settle_s: float,
+                      period: float) -> list[tuple[int, float]]:
+    """The hold, the rc steps and the holds between them, airborne (``pose()`` runs the
+    safety checks each period); the (rc, speed) samples."""
+    lim = cfg.limits
 
     def hold(seconds: float) -> None:
         end = time.monotonic() + seconds
@@ -165,7 +187,8 @@ def _fly_steps(cfg: FlightConfig, drone: str, body: str, link: Any, source: Pose
                 mid = last
             time.sleep(period)
         link.hold()
-        assert mid is not None
+        if mid is None:  # a step shorter than one period: no second half to measure
+            raise FlightError(f"rc step of {step_s} s is shorter than a control period")
         dt = last[2] - mid[2]
         v_world = (last[0] - mid[0]) / max(dt, 1e-3)
         return float(world_to_body(v_world[None], np.array([mid[1]]))[0, _BODY_AXIS[axis]])
@@ -177,5 +200,4 @@ def _fly_steps(cfg: FlightConfig, drone: str, body: str, link: Any, source: Pose
         hold(1.0)
         samples.append((-int(r), step(-r)))
         hold(1.0)
-    link.land()
     return samples

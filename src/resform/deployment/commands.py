@@ -80,7 +80,10 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     _limit_torch_threads()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     cfg = _load_config(args)
-    steps = [int(v) for v in args.rc.split(",")]
+    try:
+        steps = [int(v) for v in args.rc.split(",")]
+    except ValueError:
+        raise ValueError(f"--rc: comma-separated integers in 1..100, got {args.rc!r}") from None
     res = calibrate_rc(cfg, args.drone, steps, step_s=args.step_s, axis=args.axis)
     for rc, speed in res.samples:
         print(f"  rc {rc:4d}: {speed:.3f} m/s")

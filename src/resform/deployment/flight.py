@@ -567,7 +567,12 @@ class FlightRuntime:
             self._last_tick_t = now
             ref_p, ref_v, ref_a = self.reference(self.mission_time)
             out = self.controller.step(self.pos, vel, self.usable, ref_p, ref_v, ref_a)
-            cmd[:] = out.cmd
+            cmd[:] = out.cmd  # a non-finite action is already a zero command here
+            broken = ~np.isfinite(out.action[:, :3]).all(axis=1)
+            if broken.any():  # a diverged policy cannot hold a formation: land everyone
+                safety.request_land_all(
+                    now, "policy_output", "non-finite policy action for "
+                    + ", ".join(self.names[1 + i] for i in np.flatnonzero(broken)))
             if paused:
                 modes = ["hold" if m == "fly" else m for m in modes]
         elif phase in ("takeoff", "land"):

@@ -9,11 +9,13 @@ torch installed; loading the weights (``resform.learning.policies``) needs torch
 from __future__ import annotations
 
 import hashlib
+import re
 from importlib import resources
 from pathlib import Path
 
 #: The paper's three learned columns, then issue 14's general policy (trained on train-dr).
 SHIPPED = ("gat", "ppo", "sac", "gat-dr", "gat-relay")
+_STEP = re.compile(r"step_[0-9]+")  # a checkpoint directory's name
 
 
 class CheckpointError(RuntimeError):
@@ -33,8 +35,8 @@ def list_checkpoints(root: Path) -> list[Path]:
     """Complete checkpoint directories under ``root``, oldest first."""
     if not root.is_dir():
         return []
-    dirs = [d for d in root.iterdir() if d.is_dir() and d.name.startswith("step_")
-            and (d / "policy.safetensors").is_file()]
+    dirs = [d for d in root.iterdir() if d.is_dir() and _STEP.fullmatch(d.name)
+            and (d / "policy.safetensors").is_file()]  # not a copy such as step_N.bak
     return sorted(dirs, key=lambda d: int(d.name.split("_")[1]))
 
 

@@ -48,6 +48,11 @@ def load_actor(name_or_dir: str | Path) -> tuple[Actor, dict[str, str]]:
         actor.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("actor.")})
     except (KeyError, RuntimeError, ValueError) as exc:
         raise CheckpointError(f"{path}: weights do not match a resform actor: {exc}") from exc
+    bad = [k for k, v in actor.state_dict().items()
+           if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:  # a diverged run's weights: every action would be NaN
+        raise CheckpointError(f"{path}: non-finite values in the actor's {', '.join(bad[:3])}"
+                              f"{' and more' if len(bad) > 3 else ''}")
     actor.eval()
     return actor, meta
 

@@ -95,7 +95,8 @@ def write_final(tr: RunTrainer, out: Path) -> None:
 
 def resume_from_latest(tr: RunTrainer, out: Path) -> None:
     """Load the newest readable checkpoint of the run ``out`` into ``tr``; an unreadable
-    newest one (a kill mid-write, a truncated file) falls back to the one before."""
+    newest one (a kill mid-write, a truncated file) or one that does not match the run (a
+    missing entry, another network's weights copied in) falls back to the one before."""
     root = out / "checkpoints"
     try:
         first = latest_checkpoint(root)
@@ -109,10 +110,13 @@ def resume_from_latest(tr: RunTrainer, out: Path) -> None:
             res, info = load_resume_file(ck / "resume.safetensors")
             tr.load_state(pol, res, info)
             if ck != first:
-                print(f"resume: {first.name} unreadable, resumed from {ck.name}")
+                print(f"resume: {first.name} unreadable or inconsistent, resumed from {ck.name}")
             return
         except CheckpointError as exc:
             errors.append(str(exc))
+        except (KeyError, ValueError, RuntimeError) as exc:  # readable, not this run's state
+            # (a missing entry, another network's shapes): the next one loads every part anew
+            errors.append(f"{ck}: does not match this run ({type(exc).__name__}: {exc})")
     raise CheckpointError("cannot resume, no readable checkpoint: " + "; ".join(errors))
 
 
