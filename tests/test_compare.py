@@ -157,6 +157,36 @@ def test_cli_merge_joins_an_earlier_run_into_one_table(tmp_path):
     assert "`nbr-displacement` is taken from" in (two / "compare.md").read_text()
 
 
+def test_a_bad_merge_file_fails_before_any_work_and_a_broken_cache_is_recomputed(
+        tmp_path, capsys):
+    """A ``--merge`` file that is missing, truncated or not a report is exit 2 naming it,
+    before anything is trained or evaluated (it used to be read at the very end); a
+    truncated evaluation cache is ignored with a warning and recomputed, giving the same
+    report."""
+    out = tmp_path / "out"
+    empty, cut = tmp_path / "empty.json", tmp_path / "cut.json"
+    empty.write_text("{}")
+    cut.write_text('{"protocol": {')
+    for bad, why in ((empty, "not a resform compare.json"), (cut, "not a readable JSON"),
+                     (tmp_path / "none.json", "no such file")):
+        assert main(["compare", "--out", str(out), "--quick", "--quiet",
+                     "--variants", "nbr-displacement", "--merge", str(bad)]) == 2
+        err = capsys.readouterr().err
+        assert f"compare --merge {bad}: {why}" in err, err
+        assert not (out / "evals").exists()
+    assert main(["compare", "--out", str(out), "--quick", "--quiet",
+                 "--variants", "nbr-displacement"]) == 0
+    first = json.loads((out / "compare.json").read_text())["variants"]
+    caches = sorted((out / "evals").rglob("*.json"))
+    assert caches
+    for c in caches:
+        c.write_text(c.read_text()[:50])
+    assert main(["compare", "--out", str(out), "--quick", "--quiet",
+                 "--variants", "nbr-displacement"]) == 0
+    assert "ignoring the unreadable evaluation cache" in capsys.readouterr().err
+    assert json.loads((out / "compare.json").read_text())["variants"] == first
+
+
 def _trained(seeds: list[int], val: list[float], ef: list[float]) -> dict:
     def stats(x):
         return {"formation_error": cmp.mean_ci(x), "collision_rate": cmp.mean_ci([0.0] * len(x))}

@@ -69,6 +69,7 @@ import copy
 import hashlib
 import json
 import math
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -397,7 +398,16 @@ def cached_evaluation(cache: Path, job: Job, scenarios: Sequence[str | dict], ep
         [list(scenarios), episodes, seed, episode_steps, job.controller,
          _weights_stamp(job.source)], sort_keys=True).encode()).hexdigest()[:16]
     path = cache / job.variant / f"{job.name}.json"
-    store = json.loads(path.read_text()) if path.is_file() else {}
+    store: dict[str, Any] = {}
+    if path.is_file():
+        try:
+            store = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            # a cache can always be rebuilt: a truncated file is recomputed, not fatal
+            print(f"compare: ignoring the unreadable evaluation cache {path} ({exc})",
+                  file=sys.stderr)
+        if not isinstance(store, dict):
+            store = {}
     if key not in store:
         store[key] = evaluate_policy(job.source, scenarios, episodes, seed, episode_steps,
                                      controller=job.controller)
@@ -588,6 +598,47 @@ def join_seeds(here: dict[str, Any], earlier: dict[str, Any], where: str) -> dic
             "robustness": joined(here["robustness"], earlier["robustness"])}
 
 
+def read_report(path: str | Path) -> dict[str, Any]:
+    """An earlier ``compare.json`` for ``--merge``, with an error naming the file (and what
+    is wrong) for a file that is missing, truncated or not a comparison report."""
+    try:
+        other = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ValueError(f"compare --merge {path}: no such file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"compare --merge {path}: not a readable JSON file ({exc})") from None
+    if not (isinstance(other, dict) and isinstance(other.get("protocol"), dict)
+            and isinstance(other.get("variants"), dict)
+            and isinstance(other["protocol"].get("grids"), dict)
+            and all(isinstance(e, dict) and "kind" in e for e in other["variants"].values())):
+        raise ValueError(f"compare --merge {path}: not a resform compare.json (it needs "
+                         "'protocol' with 'grids', and 'variants' with a 'kind' each)")
+    unknown = sorted(set(other["variants"]) - set(ALL_VARIANTS))
+    if unknown:
+        raise ValueError(f"compare --merge {path}: unknown variants {unknown}")
+    return other
+
+
+def check_mergeable(proto: dict[str, Any], other: dict[str, Any], path: str | Path) -> None:
+    """``other`` (:func:`read_report`) can join a report on protocol ``proto``
+    (``Protocol.as_dict``): the same ``MERGE_KEYS``, and for each reinforcement learner it
+    would add, the same grid of its algorithm; else a ``ValueError`` naming the field."""
+    for key in MERGE_KEYS:
+        if other["protocol"].get(key) != proto.get(key):
+            raise ValueError(f"compare --merge {path}: protocol.{key} differs "
+                             f"({other['protocol'].get(key)!r} there, "
+                             f"{proto.get(key)!r} here)")
+    for v, entry in other["variants"].items():
+        if v in proto["variants"] or entry["kind"] != "rl":
+            continue
+        algo = VARIANTS[v]["algo"]
+        if other["protocol"]["grids"].get(algo) != proto["grids"][algo]:
+            raise ValueError(f"compare --merge {path}: {v} was tuned on "
+                             f"protocol.grids.{algo} = "
+                             f"{other['protocol']['grids'].get(algo)!r}, not "
+                             f"{proto['grids'][algo]!r}")
+
+
 def merge_reports(report: dict[str, Any], earlier: Sequence[str | Path]) -> dict[str, Any]:
     """Add to ``report`` every variant of the ``earlier`` ``compare.json`` files that it
     lacks, so that a protocol run in pieces (several machines, several sessions whose run
@@ -600,12 +651,8 @@ def merge_reports(report: dict[str, Any], earlier: Sequence[str | Path]) -> dict
     common, this report's entry wins."""
     proto = report["protocol"]
     for path in earlier:
-        other = json.loads(Path(path).read_text())
-        for key in MERGE_KEYS:
-            if other["protocol"].get(key) != proto.get(key):
-                raise ValueError(f"compare --merge {path}: protocol.{key} differs "
-                                 f"({other['protocol'].get(key)!r} there, "
-                                 f"{proto.get(key)!r} here)")
+        other = read_report(path)
+        check_mergeable(proto, other, path)
         for v, entry in other["variants"].items():
             mine = report["variants"].get(v)
             if (mine is not None and mine["kind"] != "classical" and _seeds_of(mine)
@@ -617,13 +664,6 @@ def merge_reports(report: dict[str, Any], earlier: Sequence[str | Path]) -> dict
                 continue
             if v in report["variants"] or v in proto["variants"]:
                 continue  # what this run has (or was asked for) wins
-            if entry["kind"] == "rl":
-                algo = VARIANTS[v]["algo"]
-                if other["protocol"]["grids"][algo] != proto["grids"][algo]:
-                    raise ValueError(f"compare --merge {path}: {v} was tuned on "
-                                     f"protocol.grids.{algo} = "
-                                     f"{other['protocol']['grids'][algo]!r}, not "
-                                     f"{proto['grids'][algo]!r}")
             report["variants"][v] = entry
             report.setdefault("merged", {})[v] = {"file": str(path),
                                                   "commit": other.get("commit")}
@@ -648,6 +688,8 @@ def run_compare(out: Path, proto: Protocol, ray_address: str | None = None,
     from resform.provenance import git_commit
 
     t0 = time.perf_counter()
+    for path in merge:  # before any work: a bad --merge file must not cost the run
+        check_mergeable(proto.as_dict(), read_report(path), path)
     out = Path(out).resolve()
     cache = out / "evals"
     cells = build_cells(proto.cells, quick=True)
