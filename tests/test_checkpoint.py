@@ -254,3 +254,22 @@ def test_an_inconsistent_or_stray_checkpoint_falls_back_and_nan_weights_are_refu
     save_file(tensors, str(bad), metadata=meta)
     with pytest.raises(CheckpointError, match=f"non-finite values in the actor's {key[6:]}"):
         load_actor(bad.parent)
+
+
+def test_a_torn_log_tail_is_dropped_on_resume(tiny, tmp_path):
+    """A kill mid-write (or a full disk) can leave a partial row or NUL bytes at the end of
+    ``train_log.csv``: the resumed run drops them with the rows after its checkpoint, and
+    its log is the uninterrupted run's, row for row but the wall-clock columns."""
+    full, part = tmp_path / "full", tmp_path / "part"
+    train_ppo(_ppo_cfg(tiny, 96 * 4), full, progress=False)
+    train_ppo(_ppo_cfg(tiny, 96 * 4), part, stop_after=96 * 2, progress=False)
+    with (part / "train_log.csv").open("a") as fh:
+        fh.write("3,288,0.1\n")  # a row cut short, then NUL bytes in the next one
+        fh.write("\x00" * 64)
+    resume_run(part, progress=False)
+    import csv
+
+    def rows(run):  # noqa: ANN001, ANN202
+        with (run / "train_log.csv").open(newline="") as fh:
+            return [(r["update"], r["steps"], r["loss_policy"]) for r in csv.DictReader(fh)]
+    assert rows(part) == rows(full)

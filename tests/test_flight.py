@@ -278,6 +278,9 @@ def test_paper_flight_config() -> None:
     (lambda r: r["mocap"].update(axes="xup"), "mocap.axes"),
     (lambda r: r["policy"].update(velocity="radar"), "policy.velocity"),
     (lambda r: r.update(wings=2), "wings"),
+    (lambda r: r.update(log="flights/{foo}.jsonl"), "log"),  # read only at take-off before
+    (lambda r: r.update(log="flights/{0}.jsonl"), "log"),
+    (lambda r: r.update(log="flights/{name"), "log"),
     (lambda r: r["formation"].update(offsets=[[0, 1]] * 4), "formation.offsets[0]"),
 ])
 def test_config_errors_name_the_field(mutate, field: str) -> None:

@@ -94,6 +94,51 @@ def test_bad_flight_config_is_exit_2(tmp_path, capsys) -> None:
         capsys.readouterr().err
 
 
+def test_unreadable_inputs_and_outputs_are_exit_2_naming_them(tmp_path, capsys) -> None:
+    """A scenario or flight config that is not UTF-8 text, an ``--out`` below a file, and
+    ``calibrate-rc --rc`` that is not a list of integers: each exit 2 with a one-line
+    message naming it (they were tracebacks or messages naming nothing), and ``eval``
+    fails on its ``--out`` before it flies any episode."""
+    binary = tmp_path / "bin.toml"
+    binary.write_bytes(b'name = "\xff\xfe"\n')
+    args = ["--episodes", "1", "--quiet"]
+    assert main(["eval", "--controller", "displacement", "--scenario", str(binary),
+                 "--out", str(tmp_path / "o"), *args]) == 2
+    assert f"scenario '{binary}': not a UTF-8 text file" in capsys.readouterr().err
+    assert main(["fly", "--config", str(binary), "--dry-run", "--no-keys"]) == 2
+    assert f"flight config '{binary}': not a UTF-8 text file" in capsys.readouterr().err
+    afile = tmp_path / "a-file"
+    afile.write_text("x")
+    assert main(["eval", "--controller", "displacement", "--mission", "circle",
+                 "--out", str(afile / "sub"), *args]) == 2
+    err = capsys.readouterr()
+    assert "Not a directory" in err.err and "formation_error" not in err.out
+    assert main(["calibrate-rc", "--config", "paper_flight_fake", "--drone", "f2",
+                 "--rc", "abc"]) == 2
+    assert "--rc: comma-separated integers in 1..100, got 'abc'" in capsys.readouterr().err
+
+
+def test_table_and_robustness_check_every_name_before_any_run(tmp_path, capsys) -> None:
+    """An unknown controller or mission, or a policy directory that holds no policy, is
+    exit 2 naming it before the first run (they used to fail when their turn came, after
+    the runs before them), and nothing is written."""
+    out = tmp_path / "t"
+    quick = ["--episodes", "1", "--quiet", "--no-figures"]
+    assert main(["table", "--out", str(out), "--controllers", "displacement",
+                 "--missions", "circle,nope", *quick]) == 2
+    assert "scenario 'nope'" in capsys.readouterr().err
+    assert main(["table", "--out", str(out), "--controllers", "displacement,nope",
+                 "--missions", "circle", *quick]) == 2
+    assert "unknown controller 'nope'" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["robustness", "--out", str(out), "--quick", "--axes", "loss",
+                 "--controllers", "displacement", "--policy", f"mine={empty}", "--workers",
+                 "1", *quick]) == 2
+    assert str(empty) in capsys.readouterr().err
+    assert not out.exists()
+
+
 # ------------------------------------------------------------------ the stale trajectory field
 
 

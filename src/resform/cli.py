@@ -19,13 +19,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
     scen = load_scenario(args.mission or args.scenario)
     ctrl = make_controller(args.controller, scen, args.policy)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)  # an unusable --out fails before the rollout
     t0 = time.perf_counter()
     roll = run_episodes(scen, ctrl, args.controller, episodes=args.episodes, seed=args.seed,
                         progress=not args.quiet)
     summ = roll.summary()
     summ["wall_s"] = round(time.perf_counter() - t0, 3)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(summ, indent=1))
     if args.figures:
         from resform.evaluation import figures
@@ -42,11 +42,14 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_table(args: argparse.Namespace) -> int:
-    from resform.evaluation.controllers import available_controllers
+    from resform.evaluation.controllers import available_controllers, check_controllers
     from resform.evaluation.table import evaluate_grid, write_figures, write_table
+    from resform.simulation.scenario import load_scenario
 
     controllers = args.controllers.split(",") if args.controllers else available_controllers()
     missions = args.missions.split(",") if args.missions else list(BUILTIN_MISSIONS)
+    scenarios = [load_scenario(m) for m in missions]  # every name checked before any run
+    check_controllers(controllers, scenarios[0])
     t0 = time.perf_counter()
     from resform.ray_support import ray_session  # imports Ray only with --ray
 
@@ -159,8 +162,9 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def _cmd_robustness(args: argparse.Namespace) -> int:
-    from resform.evaluation.controllers import available_controllers
-    from resform.evaluation.robustness import robustness
+    from resform.evaluation.controllers import available_controllers, check_controllers
+    from resform.evaluation.robustness import BASE_MISSION, robustness
+    from resform.simulation.scenario import load_scenario
 
     controllers = (args.controllers.split(",") if args.controllers
                    else available_controllers(general=True))
@@ -182,6 +186,7 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 1:
         print("resform robustness: --workers must be >= 1", file=sys.stderr)
         return 2
+    check_controllers(controllers, load_scenario(BASE_MISSION), policy_dirs)  # before any run
     t0 = time.perf_counter()
     from resform.ray_support import ray_session  # imports Ray only with --ray
 
@@ -403,6 +408,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"resform: {exc}", file=sys.stderr)
         return 2
     except RuntimeError as exc:  # CheckpointError and friends
+        print(f"resform: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a path that is a file, a directory without write permission, ...
         print(f"resform: {exc}", file=sys.stderr)
         return 2
 

@@ -28,7 +28,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal, get_args
 
-from pydantic import Field
+from pydantic import AfterValidator, Field
 
 from resform.deployment.links import URI_SCHEMES, is_crazyflie_uri
 from resform.simulation import schema
@@ -337,10 +337,25 @@ class _Mocap(Table):
     position_noise_std: schema.NonNegative = UNSET
 
 
+def _log_pattern(value: str) -> str:
+    """The log path pattern formats with ``{name}`` and ``{time}`` alone."""
+    allowed = "allowed: {name}, {time}; write {{ and }} for a brace"
+    try:
+        value.format(name="n", time="t")
+    except KeyError as exc:
+        raise schema.invalid(f"unknown placeholder {{{exc.args[0]}}} ({allowed})") from None
+    except IndexError:
+        raise schema.invalid(f"a positional placeholder such as {{}} or {{0}} ({allowed})"
+                             ) from None
+    except ValueError as exc:
+        raise schema.invalid(f"not a valid path pattern: {exc} ({allowed})") from None
+    return value
+
+
 class _FlightFile(Table):
     name: schema.Text = UNSET
     description: schema.AnyText = ""
-    log: schema.Text = UNSET
+    log: Annotated[schema.Text, AfterValidator(_log_pattern)] = UNSET
     mission: _Mission = _Mission()
     leader: _Leader
     formation: _Formation
@@ -521,7 +536,11 @@ def _read(source: str | Path) -> tuple[str, str, str]:
     if not path.is_file():
         raise FlightConfigError(f"flight config '{src}': no such file (shipped configs: "
                                 f"{', '.join(shipped_flight_configs())})")
-    return path.read_text(), path.stem, str(path)
+    try:
+        return path.read_text(encoding="utf-8"), path.stem, str(path)
+    except UnicodeDecodeError as exc:
+        raise FlightConfigError(f"flight config '{source}': not a UTF-8 text file ({exc})"
+                                ) from None
 
 
 def flight_config_dict(source: str | Path) -> dict:

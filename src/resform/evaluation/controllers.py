@@ -113,3 +113,12 @@ def make_controller(name: str, scenario: Scenario, policy_dir: str | Path | None
         f"{', '.join(CLASSICAL_NAMES + EXTRA_CLASSICAL + ESTIMATOR_NAMES + LEARNED_NAMES)}, "
         f"{', '.join(GENERAL_NAMES)}, {GUARD}<any of them>, or {AHEAD}gat-dr / "
         f"{AHEAD}relay-sensed)")
+
+
+def check_controllers(names: list[str], scenario: Scenario,
+                      policy_dirs: dict[str, str] | None = None) -> None:
+    """Build every controller once on ``scenario`` before a long grid of runs, so that an
+    unknown name or an unreadable policy fails at once, naming it, and not after the runs
+    before it (``UnknownControllerError``, or the checkpoint's error)."""
+    for name in names:
+        make_controller(name, scenario, (policy_dirs or {}).get(name))

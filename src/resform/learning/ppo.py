@@ -747,6 +747,7 @@ def train_ppo(cfg: PPOConfig, out_dir: str | Path, resume: bool = False,
             **(tr.last_episode or NO_EPISODE_YET),
             **stats,
         }
+        log.check(row)  # every update: a diverged state is never checkpointed
         if tr.update % cfg.log_every == 0 or tr.update == tr.n_updates:
             log.write(row)
         bar.update(tr.update_size)

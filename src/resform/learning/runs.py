@@ -16,6 +16,7 @@ module does the rest: the config file, the log, and writing and finding checkpoi
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 from pathlib import Path
@@ -120,6 +121,13 @@ def resume_from_latest(tr: RunTrainer, out: Path) -> None:
     raise CheckpointError("cannot resume, no readable checkpoint: " + "; ".join(errors))
 
 
+def _update_of(row: dict[str, Any]) -> int | None:
+    try:
+        return int(row.get("update") or "")
+    except ValueError:
+        return None
+
+
 class RunLog:
     """``train_log.csv`` (and TensorBoard scalars when ``torch.utils.tensorboard`` imports).
 
@@ -136,26 +144,35 @@ class RunLog:
     def _truncate(self, update: int) -> None:
         if not self.path.is_file():
             return
-        with self.path.open() as fh:
+        with self.path.open(newline="", errors="replace") as fh:
             rows = list(csv.DictReader(fh))
-        keep = [r for r in rows if int(r["update"]) <= update]
+        # a row whose update is not a number is a torn tail (a kill mid-write, a disk
+        # that filled up): dropped with the rows after the checkpoint
+        keep = [r for r in rows if _update_of(r) is not None and _update_of(r) <= update]
         if len(keep) != len(rows) or update == 0:
-            with self.path.open("w", newline="") as fh:  # columns of older versions drop
-                w = csv.DictWriter(fh, fieldnames=self.fields, extrasaction="ignore")
-                w.writeheader()
-                w.writerows(keep)
+            buf = io.StringIO(newline="")  # columns of older versions drop
+            w = csv.DictWriter(buf, fieldnames=self.fields, extrasaction="ignore")
+            w.writeheader()
+            w.writerows(keep)
+            atomic_write_text(self.path, buf.getvalue())  # the old log or the new, never half
 
-    def write(self, row: dict[str, Any]) -> None:
-        """Append one row. ``None`` is a metric that does not exist yet or here (no episode
-        has finished; no auxiliary loss): an empty cell, no TensorBoard scalar. A NaN or an
-        infinity is a diverged run: :class:`NonFiniteMetricError` naming the field, before
-        anything is written (the last checkpoint stays the run's state)."""
+    def check(self, row: dict[str, Any]) -> None:
+        """:class:`NonFiniteMetricError` for a NaN or infinite metric in ``row``. The
+        trainers check every update's row, logged or not, before its checkpoint, so that a
+        diverged state never becomes the run's last checkpoint."""
         bad = [k for k, v in row.items() if isinstance(v, float) and not math.isfinite(v)]
         if bad:
             raise NonFiniteMetricError(
                 f"{self.path}: {', '.join(f'{k} = {row[k]}' for k in bad)} at update "
                 f"{row.get('update')} (steps {row.get('steps')}): the run diverged; nothing "
                 "was logged for it, and its last checkpoint is kept")
+
+    def write(self, row: dict[str, Any]) -> None:
+        """Append one row. ``None`` is a metric that does not exist yet or here (no episode
+        has finished; no auxiliary loss): an empty cell, no TensorBoard scalar. A NaN or an
+        infinity is a diverged run: :class:`NonFiniteMetricError` naming the field, before
+        anything is written (the last checkpoint stays the run's state)."""
+        self.check(row)
         new = not self.path.is_file()
         with self.path.open("a", newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=self.fields, extrasaction="ignore")

@@ -332,6 +332,8 @@ def train_sac(cfg: SACConfig, out_dir: str | Path, resume: bool = False,
     while tr.sim_steps < n_sim:
         stats = tr.env_step()
         stats.update(tr.learn())
+        # every step, logged or not: a diverged state is never checkpointed
+        log.check({"update": tr.sim_steps, "steps": tr.steps_done, **stats})
         bar.update(tr.agents)
         if tr.sim_steps % cfg.log_every == 0 or tr.sim_steps == n_sim:
             wall = time.perf_counter() - t0

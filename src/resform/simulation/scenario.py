@@ -578,7 +578,10 @@ def load_scenario(source: str | Path) -> Scenario:
             raise ScenarioError(
                 f"scenario '{src}': not a built-in mission ({', '.join(BUILTIN_MISSIONS)}) "
                 f"and no such file")
-        text = path.read_text()
+        try:
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError as exc:
+            raise ScenarioError(f"scenario '{src}': not a UTF-8 text file ({exc})") from None
         name, where = path.stem, path.name
     try:
         raw = tomllib.loads(text)
