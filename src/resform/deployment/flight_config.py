@@ -144,8 +144,10 @@ class ControlConfig:
     (trained with ``law_per_scenario``); 0.1 s is the simulator's point mass.
     ``law_latency``: the time (s) from a motion-capture frame to the drones acting on the
     command made from it; ``relay-ahead``, ``relay-keep``, ``relay-reach`` predict that far ahead
-    (rounded to control ticks, :func:`resform.control.laws.predict_ahead`), every other
-    policy ignores it."""
+    (rounded to control ticks, :func:`resform.control.laws.predict_ahead`), as does the law
+    part of an ONNX policy on ``relay-sensed``'s law (``gat-dr``,
+    :func:`resform.deployment.formation.flies_relay_sensed_law`); every other policy
+    ignores it."""
 
     control_hz: float = 30.0
     leader_kp: float = 1.5
