@@ -8,6 +8,7 @@ takes about 60 s on 2 cores.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import math
@@ -1079,22 +1080,29 @@ def test_shipped_onnx_matches_its_weights() -> None:
         np.testing.assert_allclose(got, want, atol=1e-5)
 
 
+@contextlib.contextmanager
+def _calibration_rig(**fake_options):  # noqa: ANN202
+    """One fake Tello on loopback, its link and its simulated mocap: ``(fake, link, src)``."""
+    with TelloSwarmSocket("127.0.0.1", 0, 0) as swarm, FakeTello(
+            IPS[0], 0, state_port=swarm.state_address[1], initial_pose=(0.0, 0.0, 0.0, 0.7),
+            **{**FAKE, **fake_options}) as fake:
+        link = swarm.link(*fake.address, command_timeout=0.5, retries=0, motion_timeout=2.0)
+        src = SimulatedPoseSource({"tello1": fake}, rate_hz=120.0)
+        try:
+            yield fake, link, src
+        finally:
+            src.stop()
+            link.close()
+
+
 def test_calibrate_rc_recovers_the_fake_gain() -> None:
     """A fake whose rc 100 is 1.25 m/s: the fitted gain is 80 rc units per m/s."""
     from resform.deployment.calibration import calibrate_rc
 
     cfg = load_flight_config("paper_flight")
-    with TelloSwarmSocket("127.0.0.1", 0, 0) as swarm, FakeTello(
-            IPS[0], 0, state_port=swarm.state_address[1], initial_pose=(0.0, 0.0, 0.0, 0.7),
-            **{**FAKE, "max_speed": 1.25}) as fake:
-        link = swarm.link(*fake.address, command_timeout=0.5, retries=0, motion_timeout=2.0)
-        src = SimulatedPoseSource({"tello1": fake}, rate_hz=120.0)
-        try:
-            res = calibrate_rc(cfg, "leader", [40], step_s=1.0, settle_s=0.5, link=link,
-                               pose_source=src)
-        finally:
-            src.stop()
-            link.close()
+    with _calibration_rig(max_speed=1.25) as (fake, link, src):
+        res = calibrate_rc(cfg, "leader", [40], step_s=1.0, settle_s=0.5, link=link,
+                           pose_source=src)
     assert [r for r, _ in res.samples] == [40, -40]
     assert res.samples[0][1] > 0 > res.samples[1][1]
     print("calibration", res)
@@ -1109,30 +1117,22 @@ def test_calibrate_rc_refuses_a_bad_step_before_take_off_and_lands_on_an_error()
     from resform.deployment.calibration import calibrate_rc
 
     cfg = load_flight_config("paper_flight")
-    with TelloSwarmSocket("127.0.0.1", 0, 0) as swarm, FakeTello(
-            IPS[0], 0, state_port=swarm.state_address[1], initial_pose=(0.0, 0.0, 0.0, 0.7),
-            **FAKE) as fake:
-        link = swarm.link(*fake.address, command_timeout=0.5, retries=0, motion_timeout=2.0)
-        src = SimulatedPoseSource({"tello1": fake}, rate_hz=120.0)
-        try:
-            for bad in (0.0, -1.0, float("nan")):
-                with pytest.raises(ValueError, match="--step-s"):
-                    calibrate_rc(cfg, "leader", [40], step_s=bad, link=link, pose_source=src)
-            assert "takeoff" not in fake.received()
+    with _calibration_rig() as (fake, link, src):
+        for bad in (0.0, -1.0, float("nan")):
+            with pytest.raises(ValueError, match="--step-s"):
+                calibrate_rc(cfg, "leader", [40], step_s=bad, link=link, pose_source=src)
+        assert "takeoff" not in fake.received()
 
-            class FailingRc:  # the real link, whose rc channel breaks once airborne
-                def __getattr__(self, name):  # noqa: ANN001, ANN204
-                    return getattr(link, name)
+        class FailingRc:  # the real link, whose rc channel breaks once airborne
+            def __getattr__(self, name):  # noqa: ANN001, ANN204
+                return getattr(link, name)
 
-                def send_rc(self, *values):  # noqa: ANN002, ANN202
-                    raise OSError("rc link lost")
+            def send_rc(self, *values):  # noqa: ANN002, ANN202
+                raise OSError("rc link lost")
 
-            with pytest.raises(OSError, match="rc link lost"):
-                calibrate_rc(cfg, "leader", [40], step_s=1.0, settle_s=0.2, link=FailingRc(),
-                             pose_source=src)
-        finally:
-            src.stop()
-            link.close()
+        with pytest.raises(OSError, match="rc link lost"):
+            calibrate_rc(cfg, "leader", [40], step_s=1.0, settle_s=0.2, link=FailingRc(),
+                         pose_source=src)
     got = fake.received()
     assert "takeoff" in got and "land" in got[got.index("takeoff"):], got
 
