@@ -273,3 +273,10 @@ def test_a_torn_log_tail_is_dropped_on_resume(tiny, tmp_path):
         with (run / "train_log.csv").open(newline="") as fh:
             return [(r["update"], r["steps"], r["loss_policy"]) for r in csv.DictReader(fh)]
     assert rows(part) == rows(full)
+    # a row cut after its first digit, whose update is below the checkpoint's: still torn
+    again = tmp_path / "again"
+    train_ppo(_ppo_cfg(tiny, 96 * 4), again, stop_after=96 * 2, progress=False)
+    with (again / "train_log.csv").open("a") as fh:
+        fh.write("1")
+    resume_run(again, progress=False)
+    assert rows(again) == rows(full)

@@ -282,6 +282,7 @@ def test_paper_flight_config() -> None:
     (lambda r: r.update(log="flights/{foo}.jsonl"), "log"),  # read only at take-off before
     (lambda r: r.update(log="flights/{0}.jsonl"), "log"),
     (lambda r: r.update(log="flights/{name"), "log"),
+    (lambda r: r.update(log="flights/{name.x}.jsonl"), "log"),
     (lambda r: r["formation"].update(offsets=[[0, 1]] * 4), "formation.offsets[0]"),
 ])
 def test_config_errors_name_the_field(mutate, field: str) -> None:
@@ -676,7 +677,7 @@ def test_relay_ahead_predicts_through_the_fakes_command_delay(rig_factory) -> No
     assert res.overruns <= 0.05 * res.ticks
 
 
-def test_gat_dr_predicts_its_law_through_control_law_latency(rig_factory) -> None:
+def test_gat_dr_predicts_its_law_through_control_law_latency(rig_factory, caplog) -> None:
     """The shipped ``gat-dr`` (``relay-sensed``'s law plus a learned correction) with
     ``control.law_latency = 0.1`` flies ``relay-ahead``'s law in its place, 3 ticks ahead
     at 30 Hz (``formation.flies_relay_sensed_law``; ``ahead-gat-dr`` in simulation); a
@@ -701,6 +702,9 @@ def test_gat_dr_predicts_its_law_through_control_law_latency(rig_factory) -> Non
     late = base.with_(control=replace(base.control, law_latency=0.1))
     assert FormationController(late, pol).ahead.ahead_steps == 3
     assert FormationController(base, pol).ahead is None
+    with caplog.at_level("WARNING"):  # a policy the latency cannot apply to says so
+        assert FormationController(late, OnnxPolicy(resolve_policy_onnx("gat"))).ahead is None
+    assert "control.law_latency = 0.1 is ignored" in caplog.text
     res, ahead = _flight_with_command_delay(rig_factory, pol, "gat-dr-ahead", 0.1,
                                             control={"law_latency": 0.1})
     _, plain = _flight_with_command_delay(rig_factory, pol, "gat-dr", 0.1)

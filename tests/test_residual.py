@@ -603,3 +603,26 @@ def test_ahead_gat_dr_keeps_its_correction_and_predicts_its_law_through_a_delay(
         out = sim.step(out.state, act)
     with pytest.raises(UnknownControllerError, match="does not fly relay-sensed's law"):
         make_controller("ahead-gat-relay", plain)
+
+
+@pytest.mark.parametrize("name", ["circle", "val-04"])
+def test_ahead_on_a_zeroed_relay_sensed_law_policy_is_relay_ahead_at_every_step(name):
+    """Known answer for the swap's premise, with a delay and jamming: the zeroed residual
+    actor on ``relay-sensed-law`` is ``relay-sensed``'s law, so ``AheadController`` over it
+    (its action minus ``relay-sensed``'s command plus ``relay-ahead``'s) commands what
+    ``relay-ahead`` commands, step by step, under a 3 + 1 step delay: on the paper's
+    Circle (F2 jammed) and on val-04 (a square path under Bernoulli link loss). Were the
+    policy's internal law not ``relay-sensed``'s, the difference would not cancel."""
+    from resform.control.classical import AheadController, RelayAheadController
+    from resform.learning.policies import PolicyController
+    from resform.simulation.scenario import _to_dict, validate_scenario_dict
+
+    raw = _to_dict(load_scenario(name))
+    raw["sensing"] = {**raw.get("sensing", {}), "delay": 3}
+    raw["actuation"] = {**raw.get("actuation", {}), "delay": 1}
+    scen = validate_scenario_dict(raw, name=f"{name}-delayed")
+    ctl = PolicyController(_relay_reference_actor(scen, residual_source="memory"), "law",
+                           decision_period=5, dt=scen.dt, memory_source="relay-sensed-law",
+                           law_refresh=True)
+    gap = _stepwise_gap(scen, AheadController(ctl, scen), RelayAheadController(scen), 150)
+    assert gap < 1e-5, gap

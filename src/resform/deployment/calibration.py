@@ -146,13 +146,16 @@ def _fly_steps(cfg: FlightConfig, drone: str, body: str, link: Any, source: Pose
                               f"({acted[0].detail}); landed")
         return tracker.pos[0].copy(), float(tracker.yaw[0]), float(tracker.last_good_t[0])
 
-    link.takeoff()
-    safety.set_status(0, DroneStatus.FLYING)
-    try:
+    try:  # a take-off that times out may have left the drone climbing: inside too
+        link.takeoff()
+        safety.set_status(0, DroneStatus.FLYING)
         samples = _steps_in_the_air(cfg, link, pose, target, steps, step_s, axis, settle_s,
                                     period)
     except BaseException:  # a safety event, an error, Ctrl-C: anything airborne lands
-        link.land()
+        try:
+            link.land()
+        except Exception:  # noqa: BLE001 - the first error is the one to raise
+            logger.exception("%s: landing after the error failed too", drone)
         raise
     link.land()
     return samples

@@ -22,6 +22,7 @@ from __future__ import annotations
 import copy
 import ipaddress
 import math
+import string
 import tomllib
 from dataclasses import dataclass, field, replace
 from importlib import resources
@@ -340,17 +341,19 @@ class _Mocap(Table):
 
 
 def _log_pattern(value: str) -> str:
-    """The log path pattern formats with ``{name}`` and ``{time}`` alone."""
+    """The log path pattern: text with the placeholders ``{name}`` and ``{time}`` only (no
+    attribute, index, conversion or format spec), ``{{`` and ``}}`` for braces."""
     allowed = "allowed: {name}, {time}; write {{ and }} for a brace"
     try:
-        value.format(name="n", time="t")
-    except KeyError as exc:
-        raise schema.invalid(f"unknown placeholder {{{exc.args[0]}}} ({allowed})") from None
-    except IndexError:
-        raise schema.invalid(f"a positional placeholder such as {{}} or {{0}} ({allowed})"
-                             ) from None
+        fields = list(string.Formatter().parse(value))
     except ValueError as exc:
         raise schema.invalid(f"not a valid path pattern: {exc} ({allowed})") from None
+    for _, key, spec, conversion in fields:
+        if key is None:
+            continue
+        if key not in ("name", "time") or spec or conversion:
+            shown = key + (f"!{conversion}" if conversion else "") + (f":{spec}" if spec else "")
+            raise schema.invalid(f"unknown placeholder {{{shown}}} ({allowed})")
     return value
 
 

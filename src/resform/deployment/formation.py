@@ -32,6 +32,7 @@ no clocks, no safety state, so each part is unit-tested alone (``tests/test_flig
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -53,6 +54,8 @@ from resform.simulation.observation import (
     policy_observation,
     under_attack,
 )
+
+logger = logging.getLogger(__name__)
 
 __all__ = [
     "FormationController",
@@ -263,8 +266,17 @@ class FormationController:
         # relay-sensed's law in the policy's action, predicted through the rig's latency
         self.ahead: AheadBackbone | None = None
         ticks = round(cfg.control.law_latency * cfg.control.control_hz)
-        if self.law is None and ticks > 0 and flies_relay_sensed_law(meta):
-            self.ahead = AheadBackbone(cfg.control.law_tau, self.dt, ticks, policy.v_max)
+        if self.law is None and ticks > 0:
+            if flies_relay_sensed_law(meta):  # the law's tau: the one the ONNX is fed
+                tau = float(policy.law[0]) if getattr(policy, "law", None) is not None \
+                    else cfg.control.law_tau
+                self.ahead = AheadBackbone(tau, self.dt, ticks, policy.v_max)
+            else:
+                logger.warning(
+                    "control.law_latency = %s is ignored: policy %s does not fly "
+                    "relay-sensed's law (an ONNX exported before 2026-12-24 lacks the "
+                    "metadata that says so: re-export it)", cfg.control.law_latency,
+                    meta.get("source", getattr(policy, "path", "")))
         self.warm_up()
 
     def warm_up(self, ticks: int = 3) -> None:
@@ -336,6 +348,10 @@ class FormationController:
         cmd = np.zeros((self.n, 3))
         cmd[0] = self.leader_command(pos[0], ref_p, ref_v)
         cmd[1:] = clip_velocity(action[:, :3].astype(float) * self.policy.v_max, self.v_max)
+        if self.ahead is not None and self.ahead.ahead_steps:  # predict with what is flown,
+            # the runtime's limits included (a drone held or landing is not modelled)
+            last = self.ahead.ahead.commands[-1]
+            self.ahead.ahead.commands[-1] = cmd[1:][None].astype(last.dtype)
         return FormationOutput(cmd, attacked_t[0], link_up[0], action,
                                self_obs, self._nbr.copy(), self._mask.copy())
 

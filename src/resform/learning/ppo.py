@@ -724,7 +724,7 @@ def train_ppo(cfg: PPOConfig, out_dir: str | Path, resume: bool = False,
     out = Path(out_dir)
     tr = build_trainer(cfg)  # the scenario and the buffer are checked before out is made
     if resume:
-        resume_from_latest(tr, out)
+        tr = resume_from_latest(tr, out, rebuild=lambda: build_trainer(cfg))
     else:
         start_run(out, cfg)
     log = RunLog(out, LOG_FIELDS, tr.update)

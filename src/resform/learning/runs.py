@@ -19,6 +19,7 @@ import csv
 import io
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -94,10 +95,14 @@ def write_final(tr: RunTrainer, out: Path) -> None:
     save_checkpoint(out, "final", tr.policy_tensors(), tr.policy_meta())
 
 
-def resume_from_latest(tr: RunTrainer, out: Path) -> None:
-    """Load the newest readable checkpoint of the run ``out`` into ``tr``; an unreadable
-    newest one (a kill mid-write, a truncated file) or one that does not match the run (a
-    missing entry, another network's weights copied in) falls back to the one before."""
+def resume_from_latest(tr: RunTrainer, out: Path,
+                       rebuild: Callable[[], RunTrainer] | None = None) -> RunTrainer:
+    """Load the newest readable checkpoint of the run ``out`` into ``tr`` and return the
+    trainer; an unreadable newest one (a kill mid-write, a truncated file) or one that
+    does not match the run (a missing entry, another network's weights copied in) falls
+    back to the one before. A checkpoint that failed half-way through loading has touched
+    ``tr``, so each further one loads into a fresh trainer from ``rebuild`` (the run's
+    builder; without it, into ``tr`` again)."""
     root = out / "checkpoints"
     try:
         first = latest_checkpoint(root)
@@ -109,15 +114,20 @@ def resume_from_latest(tr: RunTrainer, out: Path) -> None:
         try:
             pol, _ = load_policy_file(ck / "policy.safetensors")
             res, info = load_resume_file(ck / "resume.safetensors")
-            tr.load_state(pol, res, info)
-            if ck != first:
-                print(f"resume: {first.name} unreadable or inconsistent, resumed from {ck.name}")
-            return
-        except CheckpointError as exc:
+        except CheckpointError as exc:  # unreadable: tr untouched
             errors.append(str(exc))
+            continue
+        try:
+            tr.load_state(pol, res, info)
         except (KeyError, ValueError, RuntimeError) as exc:  # readable, not this run's state
-            # (a missing entry, another network's shapes): the next one loads every part anew
+            # (a missing entry, another network's shapes: load_state_dict's RuntimeError)
             errors.append(f"{ck}: does not match this run ({type(exc).__name__}: {exc})")
+            if rebuild is not None:
+                tr = rebuild()
+            continue
+        if ck != first:
+            print(f"resume: {first.name} unreadable or inconsistent, resumed from {ck.name}")
+        return tr
     raise CheckpointError("cannot resume, no readable checkpoint: " + "; ".join(errors))
 
 
@@ -144,12 +154,16 @@ class RunLog:
     def _truncate(self, update: int) -> None:
         if not self.path.is_file():
             return
-        with self.path.open(newline="", errors="replace") as fh:
-            rows = list(csv.DictReader(fh))
-        # a row whose update is not a number is a torn tail (a kill mid-write, a disk
-        # that filled up): dropped with the rows after the checkpoint
-        keep = [r for r in rows if _update_of(r) is not None and _update_of(r) <= update]
-        if len(keep) != len(rows) or update == 0:
+        text = self.path.read_text(errors="replace")
+        torn = bool(text) and not text.endswith("\n")  # a kill mid-row: the last is partial
+        rows = list(csv.DictReader(io.StringIO(text, newline="")))
+        if torn and rows:
+            rows.pop()
+        # a row with missing cells or an update that is not a number is a torn tail too
+        # (NUL bytes from a disk that filled up): dropped with the rows after the checkpoint
+        keep = [r for r in rows if None not in r.values() and _update_of(r) is not None
+                and _update_of(r) <= update]
+        if len(keep) != len(rows) or torn or update == 0:
             buf = io.StringIO(newline="")  # columns of older versions drop
             w = csv.DictWriter(buf, fieldnames=self.fields, extrasaction="ignore")
             w.writeheader()

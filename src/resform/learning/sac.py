@@ -319,7 +319,7 @@ def train_sac(cfg: SACConfig, out_dir: str | Path, resume: bool = False,
     out = Path(out_dir)
     tr = build_sac_trainer(cfg)  # the scenario is checked before out is made
     if resume:
-        resume_from_latest(tr, out)
+        tr = resume_from_latest(tr, out, rebuild=lambda: build_sac_trainer(cfg))
     else:
         start_run(out, cfg)
     n_sim = math.ceil(cfg.total_steps / tr.agents)
