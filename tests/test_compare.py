@@ -235,3 +235,28 @@ def test_merge_joins_one_variant_trained_in_two_pieces(tmp_path):
     other["selected"] = {"lr": 0.001}
     with pytest.raises(ValueError, match="selected differs"):
         cmp.join_seeds(other, old["variants"]["gat-estimate"], "earlier.json")
+
+
+def test_the_estimator_rows_have_a_grid_and_its_second_stage_keeps_the_trial_names(tmp_path):
+    """Each ``est-*`` row trains every point of ``GRIDS["estimator"]`` on the tuning seeds
+    (``EstimatorConfig`` fields, checked, a bad value naming its point); the selected
+    point, rebuilt from its sorted JSON in the grid's own key order, names the same fits,
+    so the second stage trains only the new seeds (this also holds for SAC's grid, whose
+    keys are not in alphabetical order)."""
+    proto = cmp.Protocol(variants=("est-gat", "sac-flatten"))
+    first = cmp.plan(tmp_path, proto)["est-gat"]
+    assert [j.name for j in first] == [
+        "seed0__lr=0.001__epochs=10", "seed1__lr=0.001__epochs=10",
+        "seed0__lr=0.001__epochs=30", "seed1__lr=0.001__epochs=30",
+        "seed0__lr=0.003__epochs=10", "seed1__lr=0.003__epochs=10",
+        "seed0__lr=0.003__epochs=30", "seed1__lr=0.003__epochs=30"]
+    for v, some in (("est-gat", first[2]), ("sac-flatten", cmp.plan(tmp_path, proto)[
+            "sac-flatten"][1])):
+        sel = json.loads(some.point)  # sorted keys, as the selection stores it
+        grid = {k: [sel[k]] for k in cmp.full_grid(proto, v) if k in sel}
+        again = cmp.jobs_for(tmp_path, proto, v, proto.seeds, grid)
+        assert some.name in {j.name for j in again} and len(again) == len(proto.seeds)
+    bad = dataclasses.replace(proto, grids={**cmp.GRIDS, "estimator": {"epochs": [0]}})
+    with pytest.raises(ValueError, match="epochs"):
+        cmp.plan(tmp_path, bad)
+    assert not any(tmp_path.iterdir())  # nothing created

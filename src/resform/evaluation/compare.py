@@ -27,17 +27,19 @@ The protocol, all of it here:
    the relayed memory (``PPOConfig.residual_source``).
    Beside them, rows that use no reinforcement learning: ``est-<encoder>`` (the
    displacement law on a link estimator fitted by regression,
-   ``resform.learning.estimator``, one fit per seed, its one recipe untuned) and the
+   ``resform.learning.estimator``, one fit per grid point and seed) and the
    learning-free ``nbr-displacement``, ``pred-displacement``, ``relay-displacement``,
    ``relay-reference`` and ``relay-sensed`` (one row each, no seeds). The later
    ``train-dr`` variants (``gat-relay-law-*``, ``gat-relay-sensed-*``) are defined, each
    with its reason, beside ``VARIANTS`` below.
 2. **Tuning** (``GRIDS``, chosen once before any run, one grid of four points per
    algorithm): PPO learning rate x ``std_final``, SAC learning rate x initial entropy
-   coefficient. Two stages, so that the full protocol fits a night: every grid point
-   trains the first two seeds (``TUNE_SEEDS``); the point selected on them trains the
-   remaining seeds. Every trial is a ``resform sweep`` run directory under
-   ``DIR/<variant>/trials/`` (resumable: rerun the command).
+   coefficient, the estimator's fit learning rate x epochs. Two stages, so that the full
+   protocol fits a night: every grid point trains the first two seeds (``TUNE_SEEDS``);
+   the point selected on them trains the remaining seeds. Every RL trial is a ``resform
+   sweep`` run directory under ``DIR/<variant>/trials/``, every estimator fit a
+   ``resform train-estimator`` directory ``DIR/<variant>/<seed>__<point>/`` (resumable:
+   rerun the command).
 3. **Selection on the validation set only**: each trial flies the twelve ``val-XX``
    scenarios (``docs/scenarios.md``) at evaluation seed ``VALIDATION_SEED``; a variant's
    grid point is the one with the lowest mean over its tuning seeds of the mean e_f. The
@@ -67,6 +69,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import itertools
 import json
 import math
 import sys
@@ -268,10 +271,13 @@ ALL_VARIANTS = (*VARIANTS, *ESTIMATOR_VARIANTS, *CLASSICAL_VARIANTS)
 #: 32 x 64 staggered was the first choice, dropped before any counted run: issue 11 found
 #: that it changes the learning, and the shipped recipe is 16 x 128 (docs/compare.md).
 LAYOUT: dict[str, dict[str, Any]] = {"ppo": {}, "sac": {}}
-#: The tuning grids, one per trainer, each of four points (written before any run).
+#: The tuning grids, one per trainer, each of four points (written before any run; the
+#: estimator's on 2026-12-24, before any of its points beyond the recipe's ran: the fit's
+#: learning rate x its passes over the data, the recipe's 1e-3 / 10 among them).
 GRIDS: dict[str, dict[str, list[Any]]] = {
     "ppo": {"lr": [3e-4, 1e-3], "std_final": [0.05, 0.1]},
     "sac": {"lr": [3e-4, 1e-3], "init_entcoef": [0.5, 0.05]},
+    "estimator": {"lr": [1e-3, 3e-3], "epochs": [10, 30]},
 }
 SEEDS = (0, 1, 2, 3, 4)
 TUNE_SEEDS = 2  # the first this many seeds train every grid point
@@ -305,7 +311,8 @@ class Protocol:
 def quick_protocol() -> Protocol:
     tiny = {"n_envs": 2, "batch_size": 16, "hidden": 16}
     return Protocol(
-        grids={"ppo": {"lr": [3e-4]}, "sac": {"lr": [3e-4]}}, seeds=(0, 1), steps=96,
+        grids={"ppo": {"lr": [3e-4]}, "sac": {"lr": [3e-4]}, "estimator": {"lr": [1e-3]}},
+        seeds=(0, 1), steps=96,
         layout={"ppo": {**tiny, "horizon": 8, "sim": "eager"},
                 "sac": {**tiny, "buffer_size": 64, "warmup_steps": 16, "sim": "eager"}},
         estimator={"n_envs": 2, "episodes": 1, "epochs": 1, "batch_size": 4096},
@@ -475,9 +482,42 @@ def jobs_for(out: Path, proto: Protocol, v: str, seeds: Sequence[int],
         return [Job(v, t.name, t.seed, _point(t.overrides), t.run_dir, "policy", t)
                 for t in rl_trials(out, proto, v, seeds, grid)]
     if kind == "estimator":
-        return [Job(v, f"seed{s}", s, "{}", str((out / v / f"seed{s}").resolve()),
-                    "est-displacement") for s in seeds]
+        return estimator_jobs(out, proto, v, seeds, grid)
     return [Job(v, "fixed", None, "{}", None, v)]
+
+
+def full_grid(proto: Protocol, v: str) -> dict[str, list[Any]]:
+    """The tuning grid of trained variant ``v``: its algorithm's, or the estimator's."""
+    if variant_kind(v) == "estimator":
+        return estimator_grid(proto)
+    return proto.grids[VARIANTS[v]["algo"]]
+
+
+def estimator_grid(proto: Protocol) -> dict[str, list[Any]]:
+    """The estimator rows' grid (``EstimatorConfig`` fields); none in a report written
+    before it existed: the recipe alone."""
+    return proto.grids.get("estimator", {})
+
+
+def estimator_jobs(out: Path, proto: Protocol, v: str, seeds: Sequence[int],
+                   grid: dict[str, list[Any]] | None = None) -> list[Job]:
+    """One fit per grid point x seed of estimator row ``v`` (default the protocol's whole
+    estimator grid), each config checked (a bad value names its field and point), in
+    ``DIR/<variant>/<seed>__<point>/`` named as the sweep names its trials."""
+    from resform.learning.estimator import estimator_config
+    from resform.learning.sweep import trial_name
+
+    grid = estimator_grid(proto) if grid is None else grid
+    jobs = []
+    for values in itertools.product(*grid.values()):
+        overrides = dict(zip(grid, values, strict=True))
+        for s in seeds:
+            estimator_config({**proto.estimator, **overrides, "encoder": ESTIMATOR_VARIANTS[v],
+                              "seed": s})
+            name = trial_name(s, overrides)
+            jobs.append(Job(v, name, s, _point(overrides), str((out / v / name).resolve()),
+                            "est-displacement"))
+    return jobs
 
 
 def train_job(out: Path, proto: Protocol, job: Job, all_jobs: Sequence[Job],
@@ -499,8 +539,8 @@ def train_job(out: Path, proto: Protocol, job: Job, all_jobs: Sequence[Job],
     elif job.controller == "est-displacement":
         from resform.learning.estimator import estimator_config, train_estimator
 
-        cfg = estimator_config({**proto.estimator, "encoder": ESTIMATOR_VARIANTS[job.variant],
-                                "seed": job.seed})
+        cfg = estimator_config({**proto.estimator, **json.loads(job.point),
+                                "encoder": ESTIMATOR_VARIANTS[job.variant], "seed": job.seed})
         train_estimator(cfg, Path(job.source), progress=progress)
 
 
@@ -534,7 +574,7 @@ def plan(out: Path, proto: Protocol) -> dict[str, list[Job]]:
 
         estimator_config({**proto.estimator, "encoder": "gat", "seed": 0})  # names a bad field
     tune = proto.seeds[:proto.tune_seeds]
-    return {v: jobs_for(out, proto, v, tune if v in VARIANTS else proto.seeds)
+    return {v: jobs_for(out, proto, v, tune if variant_kind(v) != "classical" else ())
             for v in proto.variants}
 
 
@@ -718,8 +758,9 @@ def run_compare(out: Path, proto: Protocol, ray_address: str | None = None,
         scores = {p: float(np.mean(s)) for p, s in by_point.items()}
         best = min(scores, key=scores.get)
         chosen[v] = {"selected": json.loads(best), "validation_score": scores}
-        if v in VARIANTS:
-            grid = {k: [x] for k, x in json.loads(best).items()}
+        if variant_kind(v) != "classical":  # the chosen point, every seed
+            sel = json.loads(best)  # in the grid's own key order, so its trials keep
+            grid = {k: [sel[k]] for k in full_grid(proto, v) if k in sel}  # their names
             final[v] = jobs_for(out, proto, v, proto.seeds, grid)
         else:
             final[v] = jobs
