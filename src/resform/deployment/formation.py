@@ -348,8 +348,9 @@ class FormationController:
         cmd = np.zeros((self.n, 3))
         cmd[0] = self.leader_command(pos[0], ref_p, ref_v)
         cmd[1:] = clip_velocity(action[:, :3].astype(float) * self.policy.v_max, self.v_max)
-        if self.ahead is not None and self.ahead.ahead_steps:  # predict with what is flown,
-            # the runtime's limits included (a drone held or landing is not modelled)
+        if self.ahead is not None:  # predict with what is flown, the runtime's limits
+            # included (ahead is only made with ticks > 0; a drone held or landing is not
+            # modelled)
             last = self.ahead.ahead.commands[-1]
             self.ahead.ahead.commands[-1] = cmd[1:][None].astype(last.dtype)
         return FormationOutput(cmd, attacked_t[0], link_up[0], action,
