@@ -139,9 +139,16 @@ def test_merge_takes_the_variants_a_report_lacks_and_refuses_another_protocol(tm
                                           grids=other_grid)))
     with pytest.raises(ValueError, match="gat-estimate was tuned on protocol.grids.ppo"):
         cmp.merge_reports(_report({"flatten-concat": "new"}), [earlier])
-    rep = _report({"flatten-concat": "new"})  # a row without a grid does not care
+    rep = _report({"flatten-concat": "new"})  # an estimator row cares for its own grid only
     earlier.write_text(json.dumps(_report({"est-gat": "old"}, grids=other_grid)))
     assert "est-gat" in cmp.merge_reports(rep, [earlier])["variants"]
+    untuned = {k: g for k, g in cmp.GRIDS.items() if k != "estimator"}  # before its grid
+    earlier.write_text(json.dumps(_report({"est-gat": "old", "nbr-displacement": "old"},
+                                          grids=untuned)))
+    with pytest.raises(ValueError, match="est-gat was tuned on protocol.grids.estimator = None"):
+        cmp.merge_reports(_report({"flatten-concat": "new"}), [earlier])
+    rep = _report({"est-gat": "new"})  # a row the report has is not taken, so not checked
+    assert cmp.merge_reports(rep, [earlier])["variants"]["nbr-displacement"]["tag"] == "old"
 
 
 def test_cli_merge_joins_an_earlier_run_into_one_table(tmp_path):

@@ -661,22 +661,25 @@ def read_report(path: str | Path) -> dict[str, Any]:
 
 def check_mergeable(proto: dict[str, Any], other: dict[str, Any], path: str | Path) -> None:
     """``other`` (:func:`read_report`) can join a report on protocol ``proto``
-    (``Protocol.as_dict``): the same ``MERGE_KEYS``, and for each reinforcement learner it
-    would add, the same grid of its algorithm; else a ``ValueError`` naming the field."""
+    (``Protocol.as_dict``): the same ``MERGE_KEYS``, and for each trained variant it would
+    add, the same grid (its algorithm's for a reinforcement learner, ``estimator`` for an
+    estimator row; a report older than the estimator grid has none, so its estimator rows,
+    fitted at the recipe alone, do not join a tuned report); else a ``ValueError`` naming
+    the field."""
     for key in MERGE_KEYS:
         if other["protocol"].get(key) != proto.get(key):
             raise ValueError(f"compare --merge {path}: protocol.{key} differs "
                              f"({other['protocol'].get(key)!r} there, "
                              f"{proto.get(key)!r} here)")
     for v, entry in other["variants"].items():
-        if v in proto["variants"] or entry["kind"] != "rl":
+        if v in proto["variants"] or entry["kind"] not in ("rl", "estimator"):
             continue
-        algo = VARIANTS[v]["algo"]
-        if other["protocol"]["grids"].get(algo) != proto["grids"][algo]:
+        key = "estimator" if entry["kind"] == "estimator" else VARIANTS[v]["algo"]
+        if other["protocol"]["grids"].get(key) != proto["grids"].get(key):
             raise ValueError(f"compare --merge {path}: {v} was tuned on "
-                             f"protocol.grids.{algo} = "
-                             f"{other['protocol']['grids'].get(algo)!r}, not "
-                             f"{proto['grids'][algo]!r}")
+                             f"protocol.grids.{key} = "
+                             f"{other['protocol']['grids'].get(key)!r}, not "
+                             f"{proto['grids'].get(key)!r}")
 
 
 def merge_reports(report: dict[str, Any], earlier: Sequence[str | Path]) -> dict[str, Any]:
