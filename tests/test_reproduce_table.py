@@ -51,3 +51,26 @@ def test_shipped_seed_statistics_are_read_from_meta(tmp_path, monkeypatch):
     monkeypatch.setattr(policies, "shipped_dir", lambda: tmp_path)
     got = reproduce.shipped_seed_stats(["gat", "ppo", "distance"])
     assert set(got) == {"gat"} and got["gat"]["seeds"] == [0, 1]
+
+
+def test_a_table_cell_runs_on_one_thread_and_gives_the_callers_back(monkeypatch):
+    import torch
+
+    from resform.evaluation import table
+
+    seen = []
+    real = table.run_episodes
+
+    def spy(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(table, "run_episodes", spy)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        table.evaluate_pair("displacement", "circle-no-attack", 1, 0)
+        assert seen == [1]
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

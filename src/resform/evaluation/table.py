@@ -34,10 +34,21 @@ def paper_table() -> dict:
 
 def evaluate_pair(controller: str, mission: str, episodes: int, seed: int,
                   policy_dir: Path | None = None) -> Rollout:
-    """One cell of the grid: ``controller``'s episodes on ``mission`` (checked metrics)."""
-    scen = load_scenario(mission)
-    ctrl = make_controller(controller, scen, policy_dir)
-    roll = run_episodes(scen, ctrl, controller, episodes=episodes, seed=seed)
+    """One cell of the grid: ``controller``'s episodes on ``mission`` (checked metrics), with
+    one torch thread, as ``compare`` and ``robustness`` evaluate: the batches are small, so a
+    second thread costs more in synchronisation than it computes (``resform reproduce``
+    39 s against 45-53 s on the 2-core machine), and any spread over processes gives the
+    same numbers. The caller's thread count is restored after."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        scen = load_scenario(mission)
+        ctrl = make_controller(controller, scen, policy_dir)
+        roll = run_episodes(scen, ctrl, controller, episodes=episodes, seed=seed)
+    finally:
+        torch.set_num_threads(threads)
     roll.summary()  # MetricError now, on a NaN/inf metric, not after the grid
     return roll
 
@@ -48,8 +59,8 @@ def evaluate_grid(controllers: Iterable[str], missions: Iterable[str] = BUILTIN_
     """``rollouts[mission][controller]`` for every pair (same seed: same spawns for all).
 
     With ``ray`` (a Ray connection open, ``resform.ray_support.ray_session``) every pair is
-    a Ray task running :func:`evaluate_pair` with this process's torch thread count, so the
-    rollouts are bitwise those of the local run.
+    a Ray task running :func:`evaluate_pair`, which runs on one torch thread either way, so
+    the rollouts are bitwise those of the local run.
     """
     controllers, missions = list(controllers), list(missions)
     policy_dirs = policy_dirs or {}
