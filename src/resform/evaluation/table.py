@@ -35,10 +35,10 @@ def paper_table() -> dict:
 def evaluate_pair(controller: str, mission: str, episodes: int, seed: int,
                   policy_dir: Path | None = None) -> Rollout:
     """One cell of the grid: ``controller``'s episodes on ``mission`` (checked metrics), with
-    one torch thread, as ``compare`` and ``robustness`` evaluate: the batches are small, so a
-    second thread costs more in synchronisation than it computes (``resform reproduce``
-    39 s against 45-53 s on the 2-core machine), and any spread over processes gives the
-    same numbers. The caller's thread count is restored after."""
+    one torch thread, as ``compare`` and ``robustness`` evaluate, so that a pair gives the
+    same numbers however the pairs are spread over processes (the batches are 10 episodes:
+    a second thread buys nothing measurable, ``docs/design.md``). The caller's thread count
+    is restored after."""
     import torch
 
     threads = torch.get_num_threads()
