@@ -14,9 +14,15 @@ follower senses the leader"). Three parts, each printing e_f (m) per scenario:
   ``--mode replace`` keeps the link up with the prediction's position and velocity.
   Both constants are the spoof guard's, chosen on the validation set earlier; nothing
   here is fitted.
+  ``--arm`` says when a follower's gate may reject at all: ``always`` (the gate above);
+  ``leader``, only after a link sample it verified against the leader sensed by range
+  (the spoof guard's exact residual below ``SPOOF_THRESHOLD``); ``neighbours``, that or a
+  sample whose slot error agrees with its neighbours' view ``e_nbr`` within the threshold.
+  Unarmed, a follower takes its link as ``relay-ahead`` does, so a forgery already on at
+  its first sample cannot lock the truth out (docs/design.md, "An armed gate").
 
     python scripts/spoof_gate.py oracle
-    python scripts/spoof_gate.py validation --mode jam
+    python scripts/spoof_gate.py validation --mode jam [--arm leader|neighbours]
     python scripts/spoof_gate.py cells --mode jam [--axes spoof-bias,spoof-ramp,...]
 """
 
@@ -28,7 +34,8 @@ import numpy as np
 import torch
 from array_api_compat import array_namespace
 
-from resform.control.spoofing import SPOOF_HORIZON, SPOOF_THRESHOLD, as_jammed
+from resform.control.classical import neighbour_slot_error
+from resform.control.spoofing import SPOOF_HORIZON, SPOOF_THRESHOLD, as_jammed, leader_residual
 from resform.evaluation.compare import VALIDATION_SCENARIOS, VALIDATION_SEED
 from resform.evaluation.controllers import make_controller
 from resform.evaluation.robustness import build_cells
@@ -44,24 +51,33 @@ class InnovationGate:
     """``inner`` behind the gate of the module docstring; ``suspected`` [B, F] as the
     spoof guard reports it."""
 
-    def __init__(self, inner, dt: float, mode: str) -> None:
-        self.inner, self.dt, self.mode = inner, dt, mode
+    def __init__(self, inner, dt: float, mode: str, arm: str = "always") -> None:
+        self.inner, self.dt, self.mode, self.arm = inner, dt, mode, arm
         self.reset()
 
     def reset(self) -> None:
         if hasattr(self.inner, "reset"):
             self.inner.reset()
-        self.mem = self.prev = self.since = self.suspected = None
+        self.mem = self.prev = self.since = self.suspected = self.armed = None
 
     def __call__(self, meas, obs=None):
         xp = array_namespace(meas.ego_vel)
         if self.mem is None or self.mem.rel.shape != meas.leader_rel.shape:
             self.mem, self.prev = None, xp.zeros_like(meas.link_up)
             self.since = xp.zeros(meas.link_up.shape, dtype=meas.ego_vel.dtype)
+            self.armed = xp.full(meas.link_up.shape, self.arm == "always")
         pred = memory.update(self.mem, as_jammed(meas, ~xp.zeros_like(meas.link_up)), self.dt)
         gap = xp.linalg.vector_norm(meas.leader_rel - pred.rel, axis=-1)
         flag = (meas.link_up & self.prev & pred.known & (gap > SPOOF_THRESHOLD)
-                & (self.since < SPOOF_HORIZON))
+                & (self.since < SPOOF_HORIZON) & self.armed)
+        if self.arm != "always":
+            res, sees_leader = leader_residual(meas)
+            verified = sees_leader & (res < SPOOF_THRESHOLD)
+            if self.arm == "neighbours":
+                e_nbr, has = neighbour_slot_error(meas)
+                gap_nbr = xp.linalg.vector_norm(meas.leader_rel - meas.offsets - e_nbr, axis=-1)
+                verified = verified | (has & (gap_nbr < SPOOF_THRESHOLD))
+            self.armed = self.armed | (meas.link_up & ~flag & verified)
         self.since = xp.where(flag, self.since + self.dt, xp.zeros_like(self.since))
         if self.mode == "jam":
             gated = as_jammed(meas, flag)
@@ -79,10 +95,10 @@ def _cell_scenarios(axes: str):
             for c in build_cells(axes.split(","))]
 
 
-def _ef(scen, seed: int, gate: str | None) -> float:
+def _ef(scen, seed: int, gate: str | None, arm: str = "always") -> float:
     ctrl = make_controller("relay-ahead", scen, None)
     if gate is not None:
-        ctrl = InnovationGate(ctrl, scen.dt, gate)
+        ctrl = InnovationGate(ctrl, scen.dt, gate, arm)
     return run_episodes(scen, ctrl, "relay-ahead", episodes=10, seed=seed).summary()[
         "formation_error"]
 
@@ -107,6 +123,7 @@ def main() -> None:
     ap.add_argument("part", choices=("oracle", "validation", "cells"))
     ap.add_argument("--mode", choices=("jam", "replace"), default="jam")
     ap.add_argument("--axes", default=SPOOF_AXES)
+    ap.add_argument("--arm", choices=("always", "leader", "neighbours"), default="always")
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.part == "oracle":
@@ -118,14 +135,15 @@ def main() -> None:
         for v in VALIDATION_SCENARIOS:
             scen = load_scenario(v)
             plain.append(_ef(scen, VALIDATION_SEED, None))
-            gated.append(_ef(scen, VALIDATION_SEED, args.mode))
-            print(f"{v:8s} relay-ahead {plain[-1]:.4f}  gate ({args.mode}) {gated[-1]:.4f}",
-                  flush=True)
+            gated.append(_ef(scen, VALIDATION_SEED, args.mode, args.arm))
+            print(f"{v:8s} relay-ahead {plain[-1]:.4f}  gate ({args.mode}, arm {args.arm}) "
+                  f"{gated[-1]:.4f}", flush=True)
         print(f"validation mean: relay-ahead {np.mean(plain):.4f}  gate {np.mean(gated):.4f}")
     else:
         for name, scen in _cell_scenarios(args.axes):
             print(f"{name:24s} relay-ahead {_ef(scen, 0, None):.4f}  "
-                  f"gate ({args.mode}) {_ef(scen, 0, args.mode):.4f}", flush=True)
+                  f"gate ({args.mode}, arm {args.arm}) {_ef(scen, 0, args.mode, args.arm):.4f}",
+                  flush=True)
 
 
 if __name__ == "__main__":
