@@ -736,3 +736,108 @@ def test_ahead_backbone_is_the_identity_without_delay_and_relay_ahead_with_one()
         out = sim.step(out.state, act)
     with pytest.raises(ValueError, match="v_max must be positive"):
         AheadBackbone(0.1, 0.02, 2, float("inf"))
+
+
+def _line_meas(t: float, link: bool, reverse_at: float | None = None):  # noqa: ANN202
+    """One follower 1 m behind a leader flying +x at 1 m/s (from x = 0 at t = 0), which
+    turns back at ``reverse_at`` (s) and flies -x; the follower stands still at x = -1."""
+    from resform.simulation.observation import Measurements
+
+    if reverse_at is None or t <= reverse_at:
+        x, v = t, 1.0
+    else:
+        x, v = reverse_at - (t - reverse_at), -1.0
+    z = torch.zeros(1, 1, 3)
+    rel = torch.tensor([[[-1.0 - x, 0.0, 0.0]]])
+    return Measurements(ego_vel=z, link_up=torch.tensor([[link]]), leader_rel=rel,
+                        leader_vel=torch.tensor([[[v, 0.0, 0.0]]]), leader_acc=z,
+                        nbr_rel=torch.zeros(1, 1, 1, 3), nbr_vel=torch.zeros(1, 1, 1, 3),
+                        nbr_offset=torch.zeros(1, 1, 1, 3),
+                        nbr_mask=torch.zeros(1, 1, 1, dtype=torch.bool),
+                        nbr_index=torch.zeros(1, 1, 1, dtype=torch.long),
+                        offsets=torch.zeros(1, 3))
+
+
+def test_probe_drift_is_zero_for_a_leader_the_model_predicts_and_measures_a_reversal():
+    """Known answers: a leader on a straight line at constant speed is exactly what the
+    constant-turn-rate model predicts, so the drift measured is 0 after the first 1 s
+    check; unknown (-1) before it. A leader that turns back at 1.5 s, checked at 2 s, is
+    1 m from where the probe put it: 1 m over its 1 s age, a drift of 1 m/s (to a step)."""
+    from resform.control.laws import JUDGE_HORIZON, probe_drift
+
+    dt = 0.05
+    n = round(JUDGE_HORIZON / dt)
+    for reverse_at, want in ((None, 0.0), (1.5, 1.0)):
+        probe = rho = None
+        for k in range(2 * n + 1):
+            probe, rho = probe_drift(probe, rho, _line_meas(k * dt, True, reverse_at), dt)
+            if k < n:
+                assert float(rho) == -1.0  # no check yet
+        assert float(rho) == pytest.approx(want, abs=2 * dt), (reverse_at, float(rho))
+    # a jammed stretch: the probe carries its sample, and checks it when the link returns
+    probe = rho = None
+    for k in range(3 * n):
+        probe, rho = probe_drift(probe, rho, _line_meas(k * dt, k == 0 or k >= 2 * n, 0.5), dt)
+    assert float(rho) > 0.5 and float(probe.age) < JUDGE_HORIZON
+
+
+def test_judged_target_reaches_only_where_the_move_costs_less_than_the_drift():
+    """``relay-judge``'s rule on the 0.9 m grid of the ``reach_slot_target`` test (F2 jammed,
+    its move 0.12 m): with no drift measured it moves as ``relay-reach``; with a model that
+    held (rho 0) it keeps its slot at any age; with rho 0.1 m/s it moves once its memory is
+    older than 1.2 s (0.12 m / 0.1 m/s), not before. Linked followers never move."""
+    from resform.control.laws import KEEP_MARGIN, judged_target, reach_slot_target
+    from resform.simulation.memory import LeaderMemory
+    from resform.simulation.observation import Measurements
+
+    offs = torch.tensor([[-0.9, 1.0, 0.0], [0.0, 1.0, 0.0], [0.9, 1.0, 0.0],
+                         [-0.9, 2.0, 0.0], [0.0, 2.0, 0.0], [0.9, 2.0, 0.0]])
+    z = torch.zeros(1, 6, 3)
+    meas = Measurements(ego_vel=z, link_up=torch.tensor([[False] + [True] * 5]),
+                        leader_rel=z, leader_vel=z, leader_acc=z,
+                        nbr_rel=torch.zeros(1, 6, 1, 3), nbr_vel=torch.zeros(1, 6, 1, 3),
+                        nbr_offset=torch.zeros(1, 6, 1, 3),
+                        nbr_mask=torch.zeros(1, 6, 1, dtype=torch.bool),
+                        nbr_index=torch.zeros(1, 6, 1, dtype=torch.long), offsets=offs)
+    keep = 0.8 - KEEP_MARGIN
+
+    def target(rho: float, age: float) -> torch.Tensor:
+        mem = LeaderMemory(rel=offs[None].clone(), vel=z, omega=z, ego_vel=z,
+                           age=torch.full((1, 6), age), known=torch.ones(1, 6, dtype=torch.bool),
+                           acc=z)
+        return judged_target(meas, mem, torch.full((1, 6), rho), keep), mem
+
+    got, mem = target(-1.0, 0.5)
+    torch.testing.assert_close(got, reach_slot_target(meas, mem, keep), atol=0, rtol=0)
+    assert float(got[0, 0, 0]) == pytest.approx(-0.78)
+    slots = offs.expand(1, 6, 3)
+    for rho, age in ((0.0, 100.0), (0.1, 1.1)):
+        torch.testing.assert_close(target(rho, age)[0], slots, atol=0, rtol=0)
+    assert float(target(0.1, 1.3)[0][0, 0, 0]) == pytest.approx(-0.78)
+
+
+def test_relay_judge_is_relay_ahead_where_no_slot_is_isolated_and_runs_on_numpy():
+    """On the paper's Circle (every slot within reach of another) ``relay-judge``'s commands
+    are ``relay-ahead``'s, step for step; on the edge cell the flight runtime's NumPy law
+    gives the torch law's commands."""
+    import numpy as np
+
+    from resform.control.laws import MemoryLaw
+    from resform.evaluation.robustness import build_cells
+    from resform.simulation.scenario import validate_scenario_dict
+
+    _same_commands("relay-judge", "relay-ahead", load_scenario("circle"))
+    edge = next(c for c in build_cells(["neighbour-edge"]) if c.value == 0.9)
+    scen = validate_scenario_dict(edge.scenario, name="edge")
+    sim = Simulator(scen, seed=0)
+    out = sim.reset(2)
+    lt = MemoryLaw("relay-judge", 0.1, scen.dt, comm_range=0.8)
+    ln = MemoryLaw("relay-judge", 0.1, scen.dt, comm_range=0.8)
+    as_np = lambda t: t._replace(**{k: v.numpy() for k, v in t._asdict().items()  # noqa: E731
+                                    if isinstance(v, torch.Tensor)})
+    for _ in range(300):
+        ct = lt.velocity_command(out.meas)
+        np.testing.assert_allclose(ln.velocity_command(as_np(out.meas)), ct.numpy(), atol=1e-4)
+        act = torch.zeros(2, scen.n_followers, 4)
+        act[..., :3] = (ct / 3.0).clamp(-1, 1)
+        out = sim.step(out.state, act)

@@ -258,8 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--controller", required=True,
                    help="distance | displacement | angle | nbr-displacement | "
                    "pred-displacement | relay-displacement | relay-reference | relay-sensed | "
-                   "relay-ahead | relay-keep | relay-reach | est-displacement | ppo | sac | "
-                   "gat | gat-dr | gat-relay")
+                   "relay-ahead | relay-keep | relay-reach | relay-judge | est-displacement | "
+                   "ppo | sac | gat | gat-dr | gat-relay")
     g = e.add_mutually_exclusive_group(required=True)
     g.add_argument("--mission", choices=BUILTIN_MISSIONS, help="a built-in mission")
     g.add_argument("--scenario", help="a scenario TOML file")

@@ -344,6 +344,18 @@ class RelayReachController(RelayAheadController):
     name = "relay-reach"  # RelayAheadController builds the law by this name
 
 
+class RelayJudgeController(RelayAheadController):
+    """``relay-reach`` whose jammed follower moves towards the nearest other slot only where
+    the move is cheaper than its memory's expected error (ours, issue 14;
+    :func:`resform.control.laws.judged_target`): the drift of the memory's model, measured
+    against the link while it was up (:func:`resform.control.laws.probe_drift`), times the
+    memory's age, against the move's length. A follower that never checked its model
+    moves, as ``relay-reach``; one whose model held keeps its slot, as ``relay-ahead``.
+    """
+
+    name = "relay-judge"  # RelayAheadController builds the law by this name
+
+
 CLASSICAL = {
     "displacement": DisplacementController,
     "distance": DistanceController,
@@ -356,6 +368,7 @@ CLASSICAL = {
     "relay-ahead": RelayAheadController,
     "relay-keep": RelayKeepController,
     "relay-reach": RelayReachController,
+    "relay-judge": RelayJudgeController,
 }
 
 

@@ -20,8 +20,10 @@ memory), ``relay-displacement`` (memory plus estimates relayed by neighbours),
 ``relay-ahead`` (``relay-sensed`` flown on the state it predicts for the step its
 command acts, through a measurement and a command delay: :func:`predict_ahead`) and
 ``relay-keep`` (``relay-ahead`` whose jammed follower keeps its nearest sensed neighbour
-in range: :func:`keep_neighbour_target`) and ``relay-reach`` (the same for the
-formation's nearest slot, from the geometry alone: :func:`reach_slot_target`).
+in range: :func:`keep_neighbour_target`), ``relay-reach`` (the same for the
+formation's nearest slot, from the geometry alone: :func:`reach_slot_target`) and
+``relay-judge`` (``relay-reach`` that reaches only when its memory's measured drift
+costs more than the move: :func:`probe_drift`, :func:`judged_target`).
 
 Shapes: B environments (1 in flight), F followers; every array ``[B, F, 3]``.
 """
@@ -220,6 +222,60 @@ def reach_slot_target(meas: Measurements, mem: memory.LeaderMemory,
 #: What a keeping law keeps within reach of its jammed followers -> their target slots.
 KEEPS = {"neighbour": keep_neighbour_target, "slot": reach_slot_target}
 
+#: s: ``relay-judge``'s probe checks its model against the link once this old (a round
+#: number chosen before any run, docs/design.md "relay-judge"; not fitted).
+JUDGE_HORIZON = 1.0
+
+
+def _where_rows(take: Array, a: memory.LeaderMemory, b: memory.LeaderMemory
+                ) -> memory.LeaderMemory:
+    """Per follower, ``a`` where ``take`` ``[B, F]`` is True, else ``b``."""
+    xp = array_namespace(take)
+    return memory.LeaderMemory(*(xp.where(take if x.ndim == 2 else take[..., None], x, y)
+                                 for x, y in zip(a, b, strict=True)))
+
+
+def probe_drift(probe: memory.LeaderMemory | None, rho: Array | None, meas: Measurements,
+                dt: float, horizon: float = JUDGE_HORIZON
+                ) -> tuple[memory.LeaderMemory, Array]:
+    """How fast the memory's constant-turn-rate model drifts from this leader, measured on
+    the link (ours, issue 14: ``relay-judge``'s evidence).
+
+    The probe is a second memory, dead-reckoned like the law's but refreshed from the link
+    only when it is at least ``horizon`` seconds old (or knows nothing yet). At each such
+    refresh, ``|r_link - r_probe| / age`` is a drift rate (m/s) of the model over that
+    age; ``rho`` keeps the largest seen, ``-1`` where none has been measured yet. A step
+    function of its state: ``(probe, rho)`` in, the next ``(probe, rho)`` out (``None``
+    for a new flight or batch).
+
+    Shapes: ``rho`` ``[B, F]``; the probe's fields as :class:`memory.LeaderMemory`'s.
+    """
+    xp = array_namespace(meas.ego_vel)
+    if rho is None or rho.shape != meas.link_up.shape:
+        probe, rho = None, xp.full(meas.link_up.shape, -1.0, dtype=meas.ego_vel.dtype)
+    carried = memory.update(probe, meas._replace(link_up=xp.zeros_like(meas.link_up)), dt)
+    due = meas.link_up & carried.known & (carried.age >= horizon - 0.5 * dt)
+    rate = (xp.linalg.vector_norm(meas.leader_rel - carried.rel, axis=-1)
+            / xp.clip(carried.age, min=dt))
+    rho = xp.where(due, xp.maximum(rho, rate), rho)
+    take = meas.link_up & (due | ~carried.known)
+    return _where_rows(take, memory.update(probe, meas, dt), carried), rho
+
+
+def judged_target(meas: Measurements, mem: memory.LeaderMemory, rho: Array,
+                  keep_range: float) -> Array:
+    """``relay-judge``'s slots: :func:`reach_slot_target`'s where its move is cheaper than
+    the memory's expected error, ``shift < rho * age`` (``shift`` the move's length, m;
+    ``rho`` from :func:`probe_drift`; ``age`` the memory's), or where ``rho`` is unknown
+    (``< 0``: a model never checked is not trusted); elsewhere each follower's own slot.
+    Shapes as :func:`reach_slot_target`; ``rho`` ``[B, F]``."""
+    xp = array_namespace(mem.rel)
+    own = meas.offsets + xp.zeros_like(mem.rel)
+    reach = reach_slot_target(meas, mem, keep_range)
+    shift = xp.linalg.vector_norm(reach - own, axis=-1)
+    acts = (rho < 0) | (rho * mem.age > shift)
+    return xp.where(acts[..., None], reach, own)
+
 
 @dataclass(frozen=True)
 class LawSpec:
@@ -229,13 +285,15 @@ class LawSpec:
     (:data:`resform.simulation.memory.TRUSTS`); ``ahead``: whether it flies on the state
     predicted for the step its command acts (:func:`predict_ahead`); ``keep``: what a
     jammed follower keeps within reach, if anything (:data:`KEEPS`: its nearest sensed
-    ``"neighbour"`` or the formation's nearest ``"slot"``)."""
+    ``"neighbour"`` or the formation's nearest ``"slot"``); ``judge``: the ``"slot"`` move
+    made only where the memory's measured drift costs more (:func:`judged_target`)."""
 
     memory: str | None
     critical: bool = False
     trust: str = "link"
     ahead: bool = False
     keep: str | None = None
+    judge: bool = False
 
 
 #: The laws :class:`MemoryLaw` runs (``resform fly`` with ``policy.source`` one of them).
@@ -248,6 +306,8 @@ LAWS: dict[str, LawSpec] = {
     "relay-ahead": LawSpec("relay", critical=True, trust="sensed", ahead=True),
     "relay-keep": LawSpec("relay", critical=True, trust="sensed", ahead=True, keep="neighbour"),
     "relay-reach": LawSpec("relay", critical=True, trust="sensed", ahead=True, keep="slot"),
+    "relay-judge": LawSpec("relay", critical=True, trust="sensed", ahead=True, keep="slot",
+                           judge=True),
 }
 
 
@@ -269,7 +329,7 @@ class MemoryLaw:
     A law with ``spec.keep`` needs ``comm_range``, the neighbour sensing range d_c (m): its
     jammed followers keep their nearest sensed neighbour (:func:`keep_neighbour_target`)
     or the formation's nearest slot (:func:`reach_slot_target`) within ``comm_range -
-    KEEP_MARGIN``.
+    KEEP_MARGIN``; with ``spec.judge`` only where :func:`judged_target` says the move pays.
     """
 
     def __init__(self, name: str, tau: float, dt: float, kp: float | None = None,
@@ -297,15 +357,20 @@ class MemoryLaw:
             self.keep_range = float(comm_range) - KEEP_MARGIN
         self.memory: memory.LeaderMemory | None = None
         self.commands: list[Array] = []  # the last ahead_steps commands, oldest first
+        self.probe: memory.LeaderMemory | None = None  # relay-judge's evidence
+        self.drift: Array | None = None
 
     def reset(self) -> None:
         self.memory = None
         self.commands = []
+        self.probe = self.drift = None
 
     def _law(self, meas: Measurements) -> tuple[Array, Array]:
         """``(a_i, v_i)``: the desired acceleration and the own velocity it is for."""
         if self.spec.memory is None:
             return displacement_acceleration(meas, self.kp, self.kv), meas.ego_vel
+        if self.spec.judge:  # on the link as measured, before any relay or prediction
+            self.probe, self.drift = probe_drift(self.probe, self.drift, meas, self.dt)
         mem = memory.update(self.memory, meas, self.dt)
         acc = None
         if self.spec.memory == "relay":
@@ -322,7 +387,9 @@ class MemoryLaw:
                                      self.dt)
             acc = mem.acc
             meas = meas._replace(ego_vel=ego)
-        if self.spec.keep is not None:
+        if self.spec.judge:
+            meas = meas._replace(offsets=judged_target(meas, mem, self.drift, self.keep_range))
+        elif self.spec.keep is not None:
             meas = meas._replace(offsets=KEEPS[self.spec.keep](meas, mem, self.keep_range))
         return acceleration_on_memory(meas, mem, self.kp, self.kv, acc,
                                       linked_on_link=self.spec.trust == "link"), ego

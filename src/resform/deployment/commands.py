@@ -108,7 +108,7 @@ def add_deployment_commands(sub: argparse._SubParsersAction) -> None:
                    help="run poses, observations, policy and safety; send nothing to drones")
     f.add_argument("--duration", type=float, help="mission seconds (overrides mission.duration)")
     f.add_argument("--policy", help="override policy.source (shipped name, directory, .onnx, "
-                   "or a learning-free law: relay-reach | relay-keep | relay-ahead | "
+                   "or a learning-free law: relay-judge | relay-reach | relay-keep | relay-ahead | "
                    "relay-sensed | relay-reference | relay-displacement | pred-displacement | "
                    "displacement)")
     f.add_argument("--log", help="log path (default: the config's log pattern)")

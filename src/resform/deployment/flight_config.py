@@ -102,10 +102,11 @@ class AttackerConfig:
 class PolicyConfig:
     """``source``: a shipped policy name (gat | gat-dr | ...), a policy or run directory, an
     ``.onnx`` file, or a learning-free law of :data:`resform.control.laws.LAWS`
-    (``relay-reach`` | ``relay-keep`` | ``relay-ahead`` | ``relay-sensed`` | ``relay-reference`` |
-    ``relay-displacement`` | ``pred-displacement`` | ``displacement``). ``velocity``: what
-    the observation's velocities are, ``"mocap"`` (filtered finite differences of the poses) or
-    ``"command"`` (the last world velocity command, as the paper's real flight did).
+    (``relay-judge`` | ``relay-reach`` | ``relay-keep`` | ``relay-ahead`` | ``relay-sensed`` |
+    ``relay-reference`` | ``relay-displacement`` | ``pred-displacement`` | ``displacement``).
+    ``velocity``: what the observation's velocities are, ``"mocap"`` (filtered finite
+    differences of the poses) or ``"command"`` (the last world velocity command, as the
+    paper's real flight did).
     ``hold_ticks``: run the policy every k-th tick and hold its action in between (1:
     every tick)."""
 
@@ -144,9 +145,10 @@ class ControlConfig:
     (``policy.source`` a law), and the law constant of an ONNX policy with a ``law`` input
     (trained with ``law_per_scenario``); 0.1 s is the simulator's point mass.
     ``law_latency``: the time (s) from a motion-capture frame to the drones acting on the
-    command made from it; ``relay-ahead``, ``relay-keep``, ``relay-reach`` predict that far ahead
-    (rounded to control ticks, :func:`resform.control.laws.predict_ahead`), as does the law
-    part of an ONNX policy on ``relay-sensed``'s law (``gat-dr``,
+    command made from it; ``relay-ahead`` and the keeping laws (``relay-keep``, ``-reach``,
+    ``-judge``) predict that far ahead (rounded to control ticks,
+    :func:`resform.control.laws.predict_ahead`), as does the law part of an ONNX policy on
+    ``relay-sensed``'s law (``gat-dr``,
     :func:`resform.deployment.formation.flies_relay_sensed_law`); every other policy
     ignores it."""
 

@@ -145,8 +145,8 @@ class LawPolicy:
     ``ahead_steps``: the ticks ``relay-ahead`` predicts (``control.law_latency``), its
     remembered commands unlimited (the runtime's own limits rarely bind in formation);
     ``n_max``: the neighbours sensed (the simulator's default buffer); ``comm_range``: the
-    sensing range d_c (``formation.comm_range``), which ``relay-keep`` and ``relay-reach``
-    keep a neighbour inside.
+    sensing range d_c (``formation.comm_range``), which ``relay-keep``, ``relay-reach`` and
+    ``relay-judge`` keep a neighbour inside.
     """
 
     n_max = 6
@@ -175,9 +175,9 @@ class LawPolicy:
 
 def load_flight_policy(cfg: FlightConfig) -> OnnxPolicy | LawPolicy:
     """The policy a flight config names: a law of :data:`~resform.control.laws.LAWS`
-    (``control.law_tau``, ticked at ``control.control_hz``; ``relay-ahead``, ``relay-keep``
-    and ``relay-reach`` predict ``control.law_latency`` ahead, the last two keep a
-    neighbour inside ``formation.comm_range``) or an ONNX policy
+    (``control.law_tau``, ticked at ``control.control_hz``; ``relay-ahead``, ``relay-keep``,
+    ``relay-reach`` and ``relay-judge`` predict ``control.law_latency`` ahead, the last three
+    keep a neighbour inside ``formation.comm_range``) or an ONNX policy
     (:func:`resolve_policy_onnx`; a ``law`` input, too, takes ``control.law_tau``)."""
     if cfg.policy.source in LAWS:
         ahead = round(cfg.control.law_latency * cfg.control.control_hz) \

@@ -25,7 +25,8 @@ LEARNED_NAMES = ("ppo", "sac", "gat")
 GENERAL_NAMES = ("gat-dr", "gat-relay")
 #: Learning-free controllers beyond the paper's three (not in its table; ``--controllers``).
 EXTRA_CLASSICAL = ("nbr-displacement", "pred-displacement", "relay-displacement",
-                   "relay-reference", "relay-sensed", "relay-ahead", "relay-keep", "relay-reach")
+                   "relay-reference", "relay-sensed", "relay-ahead", "relay-keep", "relay-reach",
+                   "relay-judge")
 #: The displacement law on a learned link estimator (resform.learning.estimator).
 ESTIMATOR_NAMES = ("est-displacement",)
 #: ``GUARD + name``: controller ``name`` behind the spoofing guard.
@@ -36,7 +37,7 @@ DISPLAY = {"distance": "Distance", "displacement": "Displacement", "angle": "Ang
            "nbr-displacement": "Nbr-displacement", "pred-displacement": "Pred-displacement",
            "relay-displacement": "Relay-displacement", "relay-reference": "Relay-reference",
            "relay-sensed": "Relay-sensed", "relay-ahead": "Relay-ahead", "relay-keep": "Relay-keep",
-           "relay-reach": "Relay-reach",
+           "relay-reach": "Relay-reach", "relay-judge": "Relay-judge",
            "est-displacement": "Est-displacement",
            "ppo": "PPO", "sac": "SAC", "gat": "GAT", "gat-dr": "GAT-DR",
            "gat-relay": "GAT-relay", "policy": "Policy"}
