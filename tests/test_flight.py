@@ -712,11 +712,13 @@ def test_gat_dr_predicts_its_law_through_control_law_latency(rig_factory, caplog
     assert res.overruns <= 0.05 * res.ticks
 
 
-def test_nominal_paper_flight_with_relay_reach(rig_factory) -> None:
+@pytest.mark.parametrize("name", ["relay-reach", "relay-judge"])
+def test_nominal_paper_flight_with_relay_reach(rig_factory, name: str) -> None:
     """The same flight with the learning-free ``relay-reach`` (``relay-ahead`` whose jammed
     follower keeps the formation's nearest slot within ``d_c - 0.02`` m, from the geometry
     alone): the jammed f2, whose nearest slot (f3's) is exactly d_c away, flies 2 cm
-    towards it from the first jammed tick.
+    towards it from the first jammed tick. ``relay-judge`` makes that move only where its
+    memory's measured drift costs more; it is held to the same bounds.
 
     Measured (2026-12-24, 3 flights): f2 mean 0.031 m, max 0.038-0.044 m after 2 s (jammed
     51 % of the mission); ``relay-keep`` 0.032 / 0.039-0.040, ``gat-dr`` 0.028-0.030 /
@@ -725,8 +727,8 @@ def test_nominal_paper_flight_with_relay_reach(rig_factory) -> None:
     """
     from resform.deployment.policy import LawPolicy
 
-    law = LawPolicy("relay-reach", 0.1, 1.0 / 30.0, comm_range=0.8)  # paper_flight's 30 Hz
-    _, res, log, _, err, att, mean, late = _nominal_flight(rig_factory, law, "relay-reach")
+    law = LawPolicy(name, 0.1, 1.0 / 30.0, comm_range=0.8)  # paper_flight's 30 Hz
+    _, res, log, _, err, att, mean, late = _nominal_flight(rig_factory, law, name)
     assert att[:, 0].mean() > 0.1 and not att[:, 1:].any()
     assert (mean[1:] < 0.06).all() and (late[1:] < 0.08).all(), (mean, late)
     assert mean[0] < 0.08 and late[0] < 0.12, (mean, late)
