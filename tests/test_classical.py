@@ -773,12 +773,21 @@ def test_probe_drift_is_zero_for_a_leader_the_model_predicts_and_measures_a_reve
             probe, rho = probe_drift(probe, rho, _line_meas(k * dt, True, reverse_at), dt)
             if k < n:
                 assert float(rho) == -1.0  # no check yet
-        assert float(rho) == pytest.approx(want, abs=2 * dt), (reverse_at, float(rho))
-    # a jammed stretch: the probe carries its sample, and checks it when the link returns
+        assert float(rho) == pytest.approx(want, abs=1e-4), (reverse_at, float(rho))
+    # a jammed stretch from 0 to 2 s: the probe carries its sample (the leader at x = 0,
+    # +1 m/s) and checks it when the link returns at 2 s, the leader turned back at 0.5 s
+    # (x = -1 where the model put it at x = 2): 3 m over 2 s
     probe = rho = None
-    for k in range(3 * n):
+    for k in range(2 * n + 1):
         probe, rho = probe_drift(probe, rho, _line_meas(k * dt, k == 0 or k >= 2 * n, 0.5), dt)
-    assert float(rho) > 0.5 and float(probe.age) < JUDGE_HORIZON
+    assert float(rho) == pytest.approx(1.5, abs=1e-4) and float(probe.age) == 0.0
+    # a batch of another size starts afresh: nothing measured
+    two = _line_meas(0.0, True)._replace(**{
+        f: torch.cat([getattr(_line_meas(0.0, True), f)] * 2) for f in
+        ("ego_vel", "link_up", "leader_rel", "leader_vel", "leader_acc", "nbr_rel", "nbr_vel",
+         "nbr_offset", "nbr_mask", "nbr_index")})
+    probe, rho = probe_drift(probe, rho, two, dt)
+    assert rho.shape == (2, 1) and (rho == -1.0).all()
 
 
 def test_judged_target_reaches_only_where_the_move_costs_less_than_the_drift():
@@ -818,11 +827,14 @@ def test_judged_target_reaches_only_where_the_move_costs_less_than_the_drift():
 
 def test_relay_judge_is_relay_ahead_where_no_slot_is_isolated_and_runs_on_numpy():
     """On the paper's Circle (every slot within reach of another) ``relay-judge``'s commands
-    are ``relay-ahead``'s, step for step; on the edge cell the flight runtime's NumPy law
-    gives the torch law's commands."""
+    are ``relay-ahead``'s, step for step. On the edge cell (F2 blind on the reversing Z
+    line) it is ``relay-reach`` command for command while F2 has measured no drift, and
+    differs from it once F2 has (it then waits until the drift pays for the move); the
+    flight runtime's NumPy law gives the torch law's commands throughout, the judged
+    steps included."""
     import numpy as np
 
-    from resform.control.laws import MemoryLaw
+    from resform.control.laws import LAWS, MemoryLaw
     from resform.evaluation.robustness import build_cells
     from resform.simulation.scenario import validate_scenario_dict
 
@@ -831,13 +843,28 @@ def test_relay_judge_is_relay_ahead_where_no_slot_is_isolated_and_runs_on_numpy(
     scen = validate_scenario_dict(edge.scenario, name="edge")
     sim = Simulator(scen, seed=0)
     out = sim.reset(2)
-    lt = MemoryLaw("relay-judge", 0.1, scen.dt, comm_range=0.8)
-    ln = MemoryLaw("relay-judge", 0.1, scen.dt, comm_range=0.8)
+    lt, ln, reach = (MemoryLaw(n, 0.1, scen.dt, comm_range=0.8)
+                     for n in ("relay-judge", "relay-judge", "relay-reach"))
     as_np = lambda t: t._replace(**{k: v.numpy() for k, v in t._asdict().items()  # noqa: E731
                                     if isinstance(v, torch.Tensor)})
-    for _ in range(300):
+    differed = 0
+    for _ in range(500):
         ct = lt.velocity_command(out.meas)
         np.testing.assert_allclose(ln.velocity_command(as_np(out.meas)), ct.numpy(), atol=1e-4)
-        act = torch.zeros(2, scen.n_followers, 4)
-        act[..., :3] = (ct / 3.0).clamp(-1, 1)
+        np.testing.assert_allclose(ln.drift, lt.drift.numpy(), atol=1e-5)
+        gap = (ct - reach.velocity_command(out.meas)).abs().amax(dim=-1)  # [B, F]
+        unmeasured = lt.drift < 0
+        assert (gap[unmeasured] < 1e-6).all()
+        differed += int((gap[~unmeasured] > 1e-3).sum())
+        act = torch.zeros(2, scen.n_followers, 4)  # no delay here: neither law's memory
+        act[..., :3] = (ct / 3.0).clamp(-1, 1)  # depends on the commands flown
         out = sim.step(out.state, act)
+    assert differed > 0 and (lt.drift[:, 0] > 0).all()
+    with pytest.raises(ValueError, match="a judged move is a slot move"):
+        LAWS["judge-neighbour"] = type(LAWS["relay-judge"])("relay", critical=True,
+                                                            trust="sensed", ahead=True,
+                                                            keep="neighbour", judge=True)
+        try:
+            MemoryLaw("judge-neighbour", 0.1, 0.02, comm_range=0.8)
+        finally:
+            del LAWS["judge-neighbour"]

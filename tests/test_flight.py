@@ -465,7 +465,7 @@ def test_flight_flies_relay_ahead_with_control_law_latency() -> None:
         return cfg.with_(control=replace(cfg.control, law_latency=latency))
 
     assert load_flight_policy(config("relay-ahead", 0.06)).law.ahead_steps == 3
-    for law in ("relay-keep", "relay-reach"):
+    for law in ("relay-keep", "relay-reach", "relay-judge"):
         keep = load_flight_policy(config(law, 0.06)).law
         assert keep.ahead_steps == 3 and keep.keep_range == pytest.approx(0.8 - 0.02)
     assert load_flight_policy(config("relay-sensed", 0.06)).law.ahead_steps == 0

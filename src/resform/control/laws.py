@@ -34,7 +34,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from array_api_compat import array_namespace
+from array_api_compat import array_namespace, device
 
 from resform.simulation import memory
 from resform.simulation.observation import Measurements
@@ -211,7 +211,9 @@ def reach_slot_target(meas: Measurements, mem: memory.LeaderMemory,
     B, F, _ = own.shape
     slots = xp.concat([xp.zeros_like(own[:, :1]), own], axis=1)  # [B, N, 3], leader first
     gap = xp.linalg.vector_norm(own[:, :, None, :] - slots[:, None, :, :], axis=-1)  # [B, F, N]
-    me = xp.arange(1, F + 1)[:, None] == xp.arange(F + 1)[None, :]  # [F, N]: own slot
+    dev = device(own)
+    me = (xp.arange(1, F + 1, device=dev)[:, None]
+          == xp.arange(F + 1, device=dev)[None, :])  # [F, N]: own slot
     gap = xp.where(me, xp.full_like(gap, math.inf), gap)
     nearest = xp.argmin(gap, axis=-1)[..., None]  # [B, F, 1]
     s = xp.take_along_axis(slots[:, None, :, :], xp.broadcast_to(nearest[..., None],
@@ -246,13 +248,14 @@ def probe_drift(probe: memory.LeaderMemory | None, rho: Array | None, meas: Meas
     refresh, ``|r_link - r_probe| / age`` is a drift rate (m/s) of the model over that
     age; ``rho`` keeps the largest seen, ``-1`` where none has been measured yet. A step
     function of its state: ``(probe, rho)`` in, the next ``(probe, rho)`` out (``None``
-    for a new flight or batch).
+    for a new flight or batch). It checks the raw link, which a spoofer can forge: a forgery
+    that jumps makes ``rho`` larger, so the follower moves sooner (it never moves less).
 
     Shapes: ``rho`` ``[B, F]``; the probe's fields as :class:`memory.LeaderMemory`'s.
     """
     xp = array_namespace(meas.ego_vel)
     if rho is None or rho.shape != meas.link_up.shape:
-        probe, rho = None, xp.full(meas.link_up.shape, -1.0, dtype=meas.ego_vel.dtype)
+        probe, rho = None, xp.full_like(meas.link_up, -1.0, dtype=meas.ego_vel.dtype)
     carried = memory.update(probe, meas._replace(link_up=xp.zeros_like(meas.link_up)), dt)
     due = meas.link_up & carried.known & (carried.age >= horizon - 0.5 * dt)
     rate = (xp.linalg.vector_norm(meas.leader_rel - carried.rel, axis=-1)
@@ -263,17 +266,20 @@ def probe_drift(probe: memory.LeaderMemory | None, rho: Array | None, meas: Meas
 
 
 def judged_target(meas: Measurements, mem: memory.LeaderMemory, rho: Array,
-                  keep_range: float) -> Array:
+                  keep_range: float, lead: float = 0.0) -> Array:
     """``relay-judge``'s slots: :func:`reach_slot_target`'s where its move is cheaper than
-    the memory's expected error, ``shift < rho * age`` (``shift`` the move's length, m;
-    ``rho`` from :func:`probe_drift`; ``age`` the memory's), or where ``rho`` is unknown
-    (``< 0``: a model never checked is not trusted); elsewhere each follower's own slot.
+    the memory's expected error, ``shift < rho * (age + lead)`` (``shift`` the move's
+    length, m; ``rho`` from :func:`probe_drift`; ``age`` the estimate's, s, which after a
+    relay is the relayed estimate's; ``lead`` the time the law predicts ahead, s), or where
+    ``rho`` is unknown (``< 0``: a model never checked is not trusted); elsewhere each
+    follower's own slot. A move that regains a relay refreshes the estimate, so its age
+    falls and the follower may return to its slot until the age grows again.
     Shapes as :func:`reach_slot_target`; ``rho`` ``[B, F]``."""
     xp = array_namespace(mem.rel)
     own = meas.offsets + xp.zeros_like(mem.rel)
     reach = reach_slot_target(meas, mem, keep_range)
     shift = xp.linalg.vector_norm(reach - own, axis=-1)
-    acts = (rho < 0) | (rho * mem.age > shift)
+    acts = (rho < 0) | (rho * (mem.age + lead) > shift)
     return xp.where(acts[..., None], reach, own)
 
 
@@ -355,6 +361,9 @@ class MemoryLaw:
                 raise ValueError(f"law {name}: comm_range (the sensing range d_c, m) must be "
                                  f"finite and above {KEEP_MARGIN} m, not {comm_range!r}")
             self.keep_range = float(comm_range) - KEEP_MARGIN
+        if self.spec.judge and self.spec.keep != "slot":
+            raise ValueError(f"law {name}: a judged move is a slot move (keep = 'slot'), "
+                             f"not keep = {self.spec.keep!r}")
         self.memory: memory.LeaderMemory | None = None
         self.commands: list[Array] = []  # the last ahead_steps commands, oldest first
         self.probe: memory.LeaderMemory | None = None  # relay-judge's evidence
@@ -388,7 +397,8 @@ class MemoryLaw:
             acc = mem.acc
             meas = meas._replace(ego_vel=ego)
         if self.spec.judge:
-            meas = meas._replace(offsets=judged_target(meas, mem, self.drift, self.keep_range))
+            meas = meas._replace(offsets=judged_target(meas, mem, self.drift, self.keep_range,
+                                                       lead=self.ahead_steps * self.dt))
         elif self.spec.keep is not None:
             meas = meas._replace(offsets=KEEPS[self.spec.keep](meas, mem, self.keep_range))
         return acceleration_on_memory(meas, mem, self.kp, self.kv, acc,
