@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     if source in LAWS:  # a learning-free law (resform.control.laws), no ONNX
         ahead = round(args.law_latency * cfg.control.control_hz) if LAWS[source].ahead else 0
         policy = LawPolicy(source, cfg.control.law_tau, 1.0 / cfg.control.control_hz,
-                           ahead_steps=ahead)
+                           ahead_steps=ahead, comm_range=cfg.comm_range)  # keeping laws
     else:
         policy = OnnxPolicy(onnx_path if source == "linear test policy"
                             else resolve_policy_onnx(source), threads=1,
