@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
 from conftest import make_scenario
@@ -825,7 +827,8 @@ def test_judged_target_reaches_only_where_the_move_costs_less_than_the_drift():
     assert float(target(0.1, 1.3)[0][0, 0, 0]) == pytest.approx(-0.78)
 
 
-def test_relay_judge_is_relay_ahead_where_no_slot_is_isolated_and_runs_on_numpy():
+def test_relay_judge_is_relay_ahead_where_no_slot_is_isolated_and_runs_on_numpy(
+        monkeypatch: pytest.MonkeyPatch) -> None:
     """On the paper's Circle (every slot within reach of another) ``relay-judge``'s commands
     are ``relay-ahead``'s, step for step. On the edge cell (F2 blind on the reversing Z
     line) it is ``relay-reach`` command for command while F2 has measured no drift, and
@@ -860,11 +863,7 @@ def test_relay_judge_is_relay_ahead_where_no_slot_is_isolated_and_runs_on_numpy(
         act[..., :3] = (ct / 3.0).clamp(-1, 1)  # depends on the commands flown
         out = sim.step(out.state, act)
     assert differed > 0 and (lt.drift[:, 0] > 0).all()
+    monkeypatch.setitem(LAWS, "judge-neighbour",
+                        replace(LAWS["relay-judge"], keep="neighbour"))
     with pytest.raises(ValueError, match="a judged move is a slot move"):
-        LAWS["judge-neighbour"] = type(LAWS["relay-judge"])("relay", critical=True,
-                                                            trust="sensed", ahead=True,
-                                                            keep="neighbour", judge=True)
-        try:
-            MemoryLaw("judge-neighbour", 0.1, 0.02, comm_range=0.8)
-        finally:
-            del LAWS["judge-neighbour"]
+        MemoryLaw("judge-neighbour", 0.1, 0.02, comm_range=0.8)
