@@ -15,6 +15,17 @@ their geometry are excluded by construction: no lemniscate, no circle of radius 
 1 rad/s, no 6-follower grid, no jammer at [0, 4, -1], no leader spawn at [0, 4, 0]
 (``tests/test_validation_set.py`` checks it, and that the shipped files are what this
 script writes). The draws are written into the files, so a scenario needs no random state.
+
+The extension (issue 14), the off-paper cases the twelve lack, where the learning-free laws
+differ from each other:
+
+    .venv/bin/python scripts/make_validation_set.py --extension --count 8 --seed 1 \
+        --out src/resform/simulation/scenarios/validation
+
+``valx-00`` ... ``valx-07``: the same geometry draws, and in turn a formation at the edge
+of sensing (spacing 0.7-1.0 m around d_c = 0.8 m), a measurement delay, a command delay
+(2-10 steps) and the quadrotor (Tello, then Crazyflie), each twice: once with a jammer on
+one follower, once (the edge family excepted) jamming every follower in range.
 """
 
 from __future__ import annotations
@@ -27,6 +38,7 @@ from pathlib import Path
 KINDS = ("grid", "wedge", "line", "ring", "column")
 TRAJECTORIES = ("circle", "line_x", "line_y", "line_z", "square", "figure_eight")
 THREATS = ("dos-one", "dos-all", "moving", "duty", "loss", "spoof")
+EXTENSION_FAMILIES = ("edge", "sensing-delay", "command-delay", "quadrotor")
 
 
 def _r(x: float, nd: int = 2) -> float:
@@ -79,7 +91,8 @@ def _threat(rng: random.Random, kind: str, n: int, centre: tuple[float, float, f
 
 
 def draw_geometry(rng: random.Random, index: int, max_followers: int = 10,
-                  speeds: tuple[float, float] = (0.8, 2.5)
+                  speeds: tuple[float, float] = (0.8, 2.5),
+                  spacings: tuple[float, float] = (0.5, 0.7)
                   ) -> tuple[str, int, float, str, tuple[float, float, float]]:
     """Scenario ``index``'s formation kind (cycled), follower count, spacing, leader
     trajectory (type cycled) and leader spawn centre, drawn in this fixed order."""
@@ -87,7 +100,7 @@ def draw_geometry(rng: random.Random, index: int, max_followers: int = 10,
     n = rng.randint(3, max_followers)
     if kind == "grid" and n == 6:
         n = 7  # never the missions' formation
-    spacing = _r(rng.uniform(0.5, 0.7))
+    spacing = _r(rng.uniform(*spacings))
     traj = _trajectory(rng, TRAJECTORIES[index % len(TRAJECTORIES)], speeds)
     centre = (_r(rng.uniform(-2.0, 2.0)), _r(rng.uniform(-2.0, 2.0)), _r(rng.uniform(0.5, 1.5)))
     return kind, n, spacing, traj, centre
@@ -126,6 +139,36 @@ def scenario_text(index: int, rng: random.Random) -> str:
     return "\n".join(lines) + "\n"
 
 
+def extension_text(index: int, rng: random.Random) -> str:
+    # The off-paper families the base set lacks, each twice (cycled): a formation at the
+    # edge of sensing (spacing 0.7-1.0 m around d_c = 0.8 m, so a jammed follower may have
+    # no neighbour to relay from), a measurement delay, a command delay (2-10 steps each)
+    # and the quadrotor (Tello, then Crazyflie); the second of each pair jams the whole
+    # swarm in range, the first one follower.
+    family = EXTENSION_FAMILIES[index % len(EXTENSION_FAMILIES)]
+    second = index >= len(EXTENSION_FAMILIES)
+    spacings = (0.7, 1.0) if family == "edge" else (0.5, 0.7)
+    kind, n, spacing, traj, centre = draw_geometry(rng, index, spacings=spacings)
+    threat = "dos-all" if second and family != "edge" else "dos-one"
+    what = {"edge": f"{spacing} m apart", "sensing-delay": "sensing delay",
+            "command-delay": "command delay",
+            "quadrotor": "crazyflie" if second else "tello"}[family]
+    lines = head_lines(
+        f"# Validation extension {index} (scripts/make_validation_set.py --extension): "
+        f"{kind} of {n}, {family}, {threat}.", f"valx-{index:02d}",
+        f"validation extension: {kind} of {n} followers, {what}, {threat}",
+        2000 + index, kind, n, spacing, traj, centre)
+    lines += ["", _threat(rng, threat, n, centre).rstrip("\n")]
+    if family == "sensing-delay":
+        lines += ["", "[sensing]", f"delay = {rng.randint(2, 10)}"]
+    elif family == "command-delay":
+        lines += ["", "[actuation]", f"delay = {rng.randint(2, 10)}"]
+    elif family == "quadrotor":
+        lines += ["", "[dynamics]", 'model = "quadrotor"',
+                  f'preset = "{"crazyflie" if second else "tello"}"']
+    return "\n".join(lines) + "\n"
+
+
 def write_set(files: dict[str, str], out: str) -> None:
     """Write ``{file name: text}`` into the directory ``out`` (made if missing)."""
     folder = Path(out)
@@ -141,13 +184,23 @@ def validation_set(count: int, seed: int) -> dict[str, str]:
     return {f"val-{k:02d}.toml": scenario_text(k, rng) for k in range(count)}
 
 
+def extension_set(count: int, seed: int) -> dict[str, str]:
+    """``{file name: TOML text}`` of the extension (``valx-XX``)."""
+    rng = random.Random(seed)
+    return {f"valx-{k:02d}.toml": extension_text(k, rng) for k in range(count)}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--count", type=int, default=12, help="scenarios to write")
     ap.add_argument("--seed", type=int, default=0, help="seed of the draws")
-    ap.add_argument("--out", required=True, help="directory to write val-XX.toml into")
+    ap.add_argument("--out", required=True, help="directory to write the files into")
+    ap.add_argument("--extension", action="store_true",
+                    help="write the off-paper extension valx-XX (edge of sensing, delays, "
+                         "quadrotor) instead of val-XX")
     a = ap.parse_args()
-    write_set(validation_set(a.count, a.seed), a.out)
+    make = extension_set if a.extension else validation_set
+    write_set(make(a.count, a.seed), a.out)
     return 0
 
 

@@ -28,7 +28,8 @@ from resform.simulation.schema import TRAJECTORY_TYPES, UNSET, FieldError, Table
 
 __all__ = ["TRAJECTORY_TYPES", "Actuation", "Attacker", "Bursts", "Duty", "Dynamics", "LinkLoss",
            "Scenario", "ScenarioError", "Sensing", "SpawnRegion", "Trajectory", "load_scenario",
-           "scenario_to_dict", "validate_scenario_dict", "VALIDATION_SCENARIOS"]
+           "scenario_to_dict", "validate_scenario_dict", "VALIDATION_SCENARIOS",
+           "VALIDATION_EXTENSION"]
 BUILTIN_MISSIONS = (
     "circle-no-attack",
     "circle",
@@ -48,6 +49,9 @@ TRAINING_SCENARIOS = ("train", "train-tilt", "train-tilt30", "train-blackout")
 #: The validation set (scripts/make_validation_set.py): what selection is scored on, never
 #: the seven missions (docs/scenarios.md, "Validation scenarios").
 VALIDATION_SCENARIOS = tuple(f"val-{k:02d}" for k in range(12))
+#: Its off-paper extension (issue 14): the edge of sensing, delays and the quadrotor, where
+#: the learning-free laws differ; ``resform compare --validation extended`` adds it.
+VALIDATION_EXTENSION = tuple(f"valx-{k:02d}" for k in range(8))
 #: The randomised training scenarios (scripts/make_dr_pool.py), members of ``train-dr``.
 DR_SCENARIOS = tuple(f"dr-{k:02d}" for k in range(16))
 #: Built-in training pools (``scenarios/pools/``): several scenarios trained on in turn
@@ -566,8 +570,8 @@ def load_scenario(source: str | Path) -> Scenario:
     """
     src = str(source)
     if (src in BUILTIN_MISSIONS or src in TRAINING_SCENARIOS or src in VALIDATION_SCENARIOS
-            or src in DR_SCENARIOS):
-        sub = ("validation/" if src in VALIDATION_SCENARIOS else
+            or src in VALIDATION_EXTENSION or src in DR_SCENARIOS):
+        sub = ("validation/" if src in VALIDATION_SCENARIOS or src in VALIDATION_EXTENSION else
                "train-dr/" if src in DR_SCENARIOS else "")
         text = resources.files("resform.simulation").joinpath(
             f"scenarios/{sub}{src}.toml").read_text()
@@ -628,7 +632,7 @@ def load_training_pool(source: str | Path) -> list[Scenario]:
     out = []
     for m in members:
         builtin = (m in BUILTIN_MISSIONS or m in TRAINING_SCENARIOS or m in VALIDATION_SCENARIOS
-                   or m in DR_SCENARIOS)
+                   or m in VALIDATION_EXTENSION or m in DR_SCENARIOS)
         out.append(load_scenario(m if builtin or base is None else base / m))
     dts = {sc.dt for sc in out}
     if len(dts) > 1:
