@@ -20,9 +20,13 @@ follower senses the leader"). Three parts, each printing e_f (m) per scenario:
   sample whose slot error agrees with its neighbours' view ``e_nbr`` within the threshold.
   Unarmed, a follower takes its link as ``relay-ahead`` does, so a forgery already on at
   its first sample cannot lock the truth out (docs/design.md, "An armed gate").
+  ``takeoff``: armed from the start, with the gate's prediction started from the leader's
+  true state before take-off (where the ground station puts every drone before the
+  flight: motion capture, or a surveyed pad), so a forgery on at the first sample is the
+  jump (docs/design.md, "The gate armed before take-off").
 
     python scripts/spoof_gate.py oracle
-    python scripts/spoof_gate.py validation --mode jam [--arm leader|neighbours]
+    python scripts/spoof_gate.py validation --mode jam [--arm leader|neighbours|takeoff]
     python scripts/spoof_gate.py cells --mode jam [--axes spoof-bias,spoof-ramp,...]
 """
 
@@ -59,18 +63,31 @@ class InnovationGate:
         if hasattr(self.inner, "reset"):
             self.inner.reset()
         self.mem = self.prev = self.since = self.suspected = self.armed = None
+        self.truth = None
+
+    def takeoff(self, truth) -> None:
+        """The leader's true state before take-off (``Measurements`` with the true
+        ``leader_rel`` / ``leader_vel`` / ``leader_acc`` and the link up): ``--arm
+        takeoff``'s start."""
+        self.truth = truth
 
     def __call__(self, meas, obs=None):
         xp = array_namespace(meas.ego_vel)
         if self.mem is None or self.mem.rel.shape != meas.leader_rel.shape:
             self.mem, self.prev = None, xp.zeros_like(meas.link_up)
             self.since = xp.zeros(meas.link_up.shape, dtype=meas.ego_vel.dtype)
-            self.armed = xp.full(meas.link_up.shape, self.arm == "always")
+            self.armed = xp.full(meas.link_up.shape, self.arm in ("always", "takeoff"))
+            if self.arm == "takeoff":
+                if self.truth is None:
+                    raise ValueError("--arm takeoff needs the state before take-off "
+                                     "(InnovationGate.takeoff)")
+                self.mem = memory.update(None, self.truth, self.dt)
+                self.prev = ~xp.zeros_like(meas.link_up)
         pred = memory.update(self.mem, as_jammed(meas, ~xp.zeros_like(meas.link_up)), self.dt)
         gap = xp.linalg.vector_norm(meas.leader_rel - pred.rel, axis=-1)
         flag = (meas.link_up & self.prev & pred.known & (gap > SPOOF_THRESHOLD)
                 & (self.since < SPOOF_HORIZON) & self.armed)
-        if self.arm != "always":
+        if self.arm in ("leader", "neighbours"):
             res, sees_leader = leader_residual(meas)
             verified = sees_leader & (res < SPOOF_THRESHOLD)
             if self.arm == "neighbours":
@@ -96,11 +113,32 @@ def _cell_scenarios(axes: str):
 
 
 def _ef(scen, seed: int, gate: str | None, arm: str = "always") -> float:
+    if arm == "takeoff" and gate is not None:
+        return _takeoff_ef(scen, seed, gate)
     ctrl = make_controller("relay-ahead", scen, None)
     if gate is not None:
         ctrl = InnovationGate(ctrl, scen.dt, gate, arm)
     return run_episodes(scen, ctrl, "relay-ahead", episodes=10, seed=seed).summary()[
         "formation_error"]
+
+
+def _takeoff_ef(scen, seed: int, mode: str) -> float:
+    """``relay-ahead`` behind the gate armed before take-off: the true leader state at the
+    spawn (at rest) starts every follower's prediction."""
+    ctrl = InnovationGate(make_controller("relay-ahead", scen, None), scen.dt, mode, "takeoff")
+    sim = Simulator(scen, seed=seed)
+    out = sim.reset(10)
+    ctrl.reset()
+    pos, vel = out.state.pos, out.state.vel
+    truth = out.meas._replace(
+        leader_rel=pos[:, 1:] - pos[:, :1], leader_vel=vel[:, :1].expand_as(vel[:, 1:]),
+        leader_acc=torch.zeros_like(vel[:, 1:]), link_up=torch.ones_like(out.meas.link_up))
+    ctrl.takeoff(truth)
+    errors = []
+    for _ in range(scen.episode_steps):
+        out = sim.step(out.state, ctrl(out.meas, out.obs))
+        errors.append(out.metrics["formation_error"].numpy())
+    return float(np.mean(errors))
 
 
 def _oracle_ef(scen, seed: int) -> float:
@@ -123,7 +161,8 @@ def main() -> None:
     ap.add_argument("part", choices=("oracle", "validation", "cells"))
     ap.add_argument("--mode", choices=("jam", "replace"), default="jam")
     ap.add_argument("--axes", default=SPOOF_AXES)
-    ap.add_argument("--arm", choices=("always", "leader", "neighbours"), default="always")
+    ap.add_argument("--arm", choices=("always", "leader", "neighbours", "takeoff"),
+                    default="always")
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.part == "oracle":
