@@ -2,13 +2,15 @@
 
     .venv/bin/python scripts/law_validation.py \
         --controllers relay-reference,relay-sensed,relay-ahead,relay-keep,relay-reach,relay-judge \
-        [--episodes 10] [--seed 500] [--json OUT]
+        [--candidates a,b,...] [--episodes 10] [--seed 500] [--json OUT] [--merge JSON ...]
 
-Each controller flies the twelve ``val-XX`` scenarios and the eight ``valx-XX`` (the edge
-of sensing, delays, the quadrotor: ``scripts/make_validation_set.py --extension``) at the
-comparison protocol's validation seed. It prints e_f per scenario, the mean over each set
-and over all twenty, and the pick: the lowest mean e_f over all twenty. No evaluation
-mission or robustness cell takes part, so the pick can be judged on them afterwards.
+Each controller flies the twelve ``val-XX`` scenarios and the ``valx-XX`` extension (the
+edge of sensing, delays, the quadrotor: ``scripts/make_validation_set.py --extension``)
+at the comparison protocol's validation seed. It prints e_f per scenario, the mean over
+each set and over both, and the pick: of the ``--candidates`` (default: every controller),
+the one with the lowest mean e_f over both sets. No evaluation mission or robustness cell
+takes part, so the pick can be judged on them afterwards. ``--merge`` adds the scores of
+an earlier ``--json`` (same seed and episodes; two processes can split the controllers).
 Any controller name ``resform eval`` takes works (learned ones need their policy).
 """
 
@@ -57,9 +59,11 @@ def means(scores: dict[str, dict[str, dict[str, float]]]) -> dict[str, dict[str,
     return res
 
 
-def pick(mean: dict[str, dict[str, float]]) -> str:
-    """The controller with the lowest mean e_f over all twenty scenarios."""
-    return min(mean, key=lambda n: mean[n]["all"])
+def pick(mean: dict[str, dict[str, float]], candidates: Sequence[str] | None = None) -> str:
+    """Of ``candidates`` (default: all), the controller with the lowest mean e_f over both
+    sets; a tie goes to the first in ``candidates``' order."""
+    names = list(candidates) if candidates else list(mean)
+    return min(names, key=lambda n: mean[n]["all"])
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -67,11 +71,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--controllers", required=True, help="comma-separated controller names")
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--seed", type=int, default=VALIDATION_SEED)
+    ap.add_argument("--candidates", help="comma-separated controllers the pick is made among "
+                    "(default: all of them)")
     ap.add_argument("--json", help="write the scores and means here")
+    ap.add_argument("--merge", action="append", default=[],
+                    help="an earlier --json whose controllers join these (repeatable)")
     a = ap.parse_args(argv)
     names = [c for c in a.controllers.split(",") if c]
     scenarios = (*VALIDATION_SCENARIOS, *VALIDATION_EXTENSION)
     scores = score(names, scenarios, a.episodes, a.seed)
+    for path in a.merge:
+        with open(path) as f:
+            old = json.load(f)
+        if (old["seed"], old["episodes"]) != (a.seed, a.episodes) or any(
+                set(per) != set(scenarios) for per in old["scores"].values()):
+            print(f"--merge {path}: another seed, episode count or scenario set",
+                  file=sys.stderr)
+            return 2
+        scores.update({c: per for c, per in old["scores"].items() if c not in scores})
+    names = list(scores)
+    candidates = [c for c in a.candidates.split(",") if c] if a.candidates else names
+    unknown = [c for c in candidates if c not in scores]
+    if unknown:
+        print(f"--candidates: not scored: {unknown}", file=sys.stderr)
+        return 2
     bad = [(c, s) for c in scores for s, m in scores[c].items()
            if not all(math.isfinite(v) for v in m.values())]
     if bad:
@@ -87,11 +110,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                if scores[c][s]["collision_rate"] > 0 else "") for c in names) + " |")
     for s in ("base", "extension", "all"):
         print(f"| mean, {s} | " + " | ".join(f"{mean[c][s]:.4f}" for c in names) + " |")
-    print(f"pick (lowest mean over all {len(scenarios)}): {pick(mean)}")
+    chosen = pick(mean, candidates)
+    print(f"pick (lowest mean over all {len(scenarios)}, of {', '.join(candidates)}): {chosen}")
     if a.json:
+        from resform.provenance import git_commit
+
         with open(a.json, "w") as f:
-            json.dump({"seed": a.seed, "episodes": a.episodes, "scores": scores,
-                       "means": mean, "pick": pick(mean)}, f, indent=1)
+            json.dump({"seed": a.seed, "episodes": a.episodes, "commit": git_commit(),
+                       "candidates": candidates, "scores": scores, "means": mean,
+                       "pick": chosen}, f, indent=1)
     return 0
 
 

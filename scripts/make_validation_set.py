@@ -19,13 +19,14 @@ script writes). The draws are written into the files, so a scenario needs no ran
 The extension (issue 14), the off-paper cases the twelve lack, where the learning-free laws
 differ from each other:
 
-    .venv/bin/python scripts/make_validation_set.py --extension --count 8 --seed 1 \
+    .venv/bin/python scripts/make_validation_set.py --extension --count 24 --seed 1 \
         --out src/resform/simulation/scenarios/validation
 
-``valx-00`` ... ``valx-07``: the same geometry draws, and in turn a formation at the edge
-of sensing (spacing 0.7-1.0 m around d_c = 0.8 m), a measurement delay, a command delay
-(2-10 steps) and the quadrotor (Tello, then Crazyflie), each twice: once with a jammer on
-one follower, once (the edge family excepted) jamming every follower in range.
+``valx-00`` ... ``valx-23``: the same geometry draws, and four families crossed with the
+six trajectory types: a formation at the edge of sensing (spacing 0.70-0.78 m, a relay
+within reach, and 0.82-1.0 m, blind, in turn; d_c = 0.8 m), a measurement delay, a command
+delay (2-10 steps) and the quadrotor (Tello and Crazyflie). Every jammer covers its target
+at the start (its first version did not: two of its eight scenarios carried no attack).
 """
 
 from __future__ import annotations
@@ -92,16 +93,17 @@ def _threat(rng: random.Random, kind: str, n: int, centre: tuple[float, float, f
 
 def draw_geometry(rng: random.Random, index: int, max_followers: int = 10,
                   speeds: tuple[float, float] = (0.8, 2.5),
-                  spacings: tuple[float, float] = (0.5, 0.7)
+                  spacings: tuple[float, float] = (0.5, 0.7), traj_type: str | None = None
                   ) -> tuple[str, int, float, str, tuple[float, float, float]]:
     """Scenario ``index``'s formation kind (cycled), follower count, spacing, leader
-    trajectory (type cycled) and leader spawn centre, drawn in this fixed order."""
+    trajectory (type cycled, or ``traj_type``) and leader spawn centre, drawn in this
+    fixed order."""
     kind = KINDS[index % len(KINDS)]
     n = rng.randint(3, max_followers)
     if kind == "grid" and n == 6:
         n = 7  # never the missions' formation
     spacing = _r(rng.uniform(*spacings))
-    traj = _trajectory(rng, TRAJECTORIES[index % len(TRAJECTORIES)], speeds)
+    traj = _trajectory(rng, traj_type or TRAJECTORIES[index % len(TRAJECTORIES)], speeds)
     centre = (_r(rng.uniform(-2.0, 2.0)), _r(rng.uniform(-2.0, 2.0)), _r(rng.uniform(0.5, 1.5)))
     return kind, n, spacing, traj, centre
 
@@ -139,33 +141,68 @@ def scenario_text(index: int, rng: random.Random) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _nearest_slot(offsets, i: int) -> float:
+    """Distance from slot ``i`` to the nearest other slot, the leader's (the origin) included."""
+    others = [(0.0, 0.0, 0.0)] + [o for k, o in enumerate(offsets) if k != i]
+    return min(math.dist(offsets[i], o) for o in others)
+
+
+def _covering_threat(rng: random.Random, target: int | None, offsets,
+                     centre: tuple[float, float, float]) -> str:
+    """A jammer that covers its target at the start: within 0.5 m across and 0.3-0.8 m
+    below the target's slot at the leader's spawn centre (the follower spawns within
+    0.15 m of its slot, the leader within 0.3 m of the centre), range 1.5-3.0 m. With
+    ``target = None`` it jams every follower in range and sits below the leader's start."""
+    base = centre if target is None else tuple(c + o for c, o in zip(centre, offsets[target],
+                                                                       strict=True))
+    x, y = (_r(c + rng.uniform(-0.5, 0.5)) for c in base[:2])
+    z = _r(base[2] - rng.uniform(0.3, 0.8))
+    head = f"[[attackers]]\nposition = [{x}, {y}, {z}]\nrange = {_r(rng.uniform(1.5, 3.0))}\n"
+    return head + ('targets = "all"\n' if target is None else f"targets = [{target}]\n")
+
+
 def extension_text(index: int, rng: random.Random) -> str:
-    # The off-paper families the base set lacks, each twice (cycled): a formation at the
-    # edge of sensing (spacing 0.7-1.0 m around d_c = 0.8 m, so a jammed follower may have
-    # no neighbour to relay from), a measurement delay, a command delay (2-10 steps each)
-    # and the quadrotor (Tello, then Crazyflie); the second of each pair jams the whole
-    # swarm in range, the first one follower.
+    # The off-paper families the base set lacks, in a full cross with the six trajectory
+    # types (scenario k: family k mod 4, trajectory type k div 4), so no family is tied to
+    # one kind of path: a formation at the edge of sensing (d_c = 0.8 m; spacing 0.70-0.78
+    # m, where a jammed follower can still reach a relay, and 0.82-1.0 m, where it is
+    # blind, in turn; a jammer on one follower), a measurement delay and a command delay
+    # (2-10 steps), and the quadrotor (Tello, Tello, Crazyflie, Crazyflie, ...). Outside
+    # the edge family one follower is jammed, then every follower in range, in turn. Every
+    # jammer covers its target at the start (_covering_threat).
+    from resform.simulation.formations import shape_offsets
+
     family = EXTENSION_FAMILIES[index % len(EXTENSION_FAMILIES)]
-    second = index >= len(EXTENSION_FAMILIES)
-    spacings = (0.7, 1.0) if family == "edge" else (0.5, 0.7)
-    kind, n, spacing, traj, centre = draw_geometry(rng, index, spacings=spacings)
-    threat = "dos-all" if second and family != "edge" else "dos-one"
-    what = {"edge": f"{spacing} m apart", "sensing-delay": "sensing delay",
-            "command-delay": "command delay",
-            "quadrotor": "crazyflie" if second else "tello"}[family]
+    rnd = index // len(EXTENSION_FAMILIES)
+    blind = family == "edge" and rnd % 2 == 1
+    spacings = ((0.82, 1.0) if blind else (0.70, 0.78)) if family == "edge" else (0.5, 0.7)
+    kind, n, spacing, traj, centre = draw_geometry(
+        rng, index, spacings=spacings, traj_type=TRAJECTORIES[rnd % len(TRAJECTORIES)])
+    offsets = shape_offsets(kind, n, spacing)
+    if family == "edge":
+        # the target: any follower when every slot is blind, else one whose nearest slot is
+        # within relay-reach's d_c - 2 cm (a grid of 3 has one slot 1.12 spacings away)
+        pool = [i for i in range(n) if blind or _nearest_slot(offsets, i) <= 0.78]
+        target: int | None = pool[rng.randrange(len(pool))]
+    else:
+        target = rng.randrange(n) if rnd % 2 == 0 else None
+    threat = "dos-one" if target is not None else "dos-all"
+    preset = "crazyflie" if (rnd // 2) % 2 == 1 else "tello"
+    what = {"edge": f"{spacing} m apart ({'blind' if blind else 'a relay within reach'})",
+            "sensing-delay": "sensing delay", "command-delay": "command delay",
+            "quadrotor": preset}[family]
     lines = head_lines(
         f"# Validation extension {index} (scripts/make_validation_set.py --extension): "
         f"{kind} of {n}, {family}, {threat}.", f"valx-{index:02d}",
         f"validation extension: {kind} of {n} followers, {what}, {threat}",
         2000 + index, kind, n, spacing, traj, centre)
-    lines += ["", _threat(rng, threat, n, centre).rstrip("\n")]
+    lines += ["", _covering_threat(rng, target, offsets, centre).rstrip("\n")]
     if family == "sensing-delay":
         lines += ["", "[sensing]", f"delay = {rng.randint(2, 10)}"]
     elif family == "command-delay":
         lines += ["", "[actuation]", f"delay = {rng.randint(2, 10)}"]
     elif family == "quadrotor":
-        lines += ["", "[dynamics]", 'model = "quadrotor"',
-                  f'preset = "{"crazyflie" if second else "tello"}"']
+        lines += ["", "[dynamics]", 'model = "quadrotor"', f'preset = "{preset}"']
     return "\n".join(lines) + "\n"
 
 

@@ -4,6 +4,8 @@ evaluation missions and their geometry."""
 from __future__ import annotations
 
 import importlib.util
+import json
+import math
 from importlib import resources
 from pathlib import Path
 
@@ -33,7 +35,7 @@ def test_shipped_files_are_what_the_script_writes():
     assert shipped == want
     assert sorted(n[:-5] for n in shipped) == list(VALIDATION_SCENARIOS)
     extension = {n: t for n, t in files.items() if n.startswith("valx-")}
-    assert extension == _script().extension_set(8, 1)
+    assert extension == _script().extension_set(24, 1)
     assert sorted(n[:-5] for n in extension) == list(VALIDATION_EXTENSION)
     assert set(files) == set(shipped) | set(extension)
 
@@ -73,36 +75,53 @@ def _nearest_slot(offsets, i: int) -> float:
                for o in others)
 
 
-def test_the_extension_holds_its_four_families_and_none_of_the_missions():
+def test_the_extension_crosses_four_families_with_six_paths_and_none_of_the_missions():
     geometry, formations, jammers = _missions_geometry()
-    edge, sensing, command, quad = [], [], [], []
-    for name in VALIDATION_EXTENSION:
+    families: dict[str, list] = {}
+    for k, name in enumerate(VALIDATION_EXTENSION):
         s = load_scenario(name)
         assert s.name == name and 3 <= s.n_followers <= 10
         assert s.offsets not in formations
         assert all(a.position not in jammers for a in s.attackers)
-        for t in s.trajectories:
-            assert t.type != "lemniscate"
-            assert (t.type, tuple(sorted(t.params.items()))) not in geometry
-        assert len(s.attackers) == 1 and s.attackers[0].kind == "dos"
-        text = (resources.files("resform.simulation")
-                .joinpath(f"scenarios/validation/{name}.toml").read_text())
-        if "sensing]" in text:
-            sensing.append(name)
-        elif "actuation]" in text:
-            command.append(name)
-        elif 'model = "quadrotor"' in text:
-            quad.append(name)
+        (t,) = s.trajectories
+        assert t.type != "lemniscate"
+        assert (t.type, tuple(sorted(t.params.items()))) not in geometry
+        (a,) = s.attackers
+        assert a.kind == "dos"
+        # the jammer covers its target (every follower near the leader for "all") at the
+        # start, wherever the ball spawns put the leader (0.3 m) and the follower (0.15 m)
+        slots = range(s.n_followers) if a.targets is None else a.targets
+        start = min(math.dist(a.position, [c + o for c, o in zip(s.leader_spawn.center,
+                                                                  s.offsets[i], strict=True)])
+                    for i in slots)
+        assert start + s.leader_spawn.radius + s.follower_spawn.radius <= a.range
+        if s.sensing.delay:
+            family = "sensing-delay"
+            assert 2 <= s.sensing.delay <= 10 and s.actuation.delay == 0
+        elif s.actuation.delay:
+            family = "command-delay"
+            assert 2 <= s.actuation.delay <= 10
+        elif s.dynamics.model == "quadrotor":
+            family = "quadrotor"
         else:
-            edge.append(name)
-            jammed = s.attackers[0].targets
-            assert len(jammed) == 1
-            assert 0.7 <= _nearest_slot(s.offsets, jammed[0]) <= 1.0
-    assert len(edge) == len(sensing) == len(command) == len(quad) == 2
-    # the edge family holds a blind slot (beyond d_c) and one a relay can still reach
-    spans = sorted(_nearest_slot(load_scenario(n).offsets, load_scenario(n).attackers[0]
-                                 .targets[0]) for n in edge)
-    assert spans[0] <= load_scenario(edge[0]).comm_range < spans[1]
+            family = "edge"
+        families.setdefault(family, []).append((k, s, t.type))
+    assert {f: len(v) for f, v in families.items()} == {
+        "edge": 6, "sensing-delay": 6, "command-delay": 6, "quadrotor": 6}
+    for members in families.values():  # each family meets each trajectory type once
+        assert sorted(t for _, _, t in members) == sorted(
+            ["circle", "line_x", "line_y", "line_z", "square", "figure_eight"])
+    for k, s, _ in families["edge"]:
+        (target,) = s.attackers[0].targets
+        nearest = _nearest_slot(s.offsets, target)
+        if k // 4 % 2:  # blind: no slot within d_c
+            assert nearest > s.comm_range
+        else:  # a relay within relay-reach's d_c - 2 cm
+            assert nearest <= s.comm_range - 0.02
+    for k, s, _ in families["sensing-delay"] + families["command-delay"] + families["quadrotor"]:
+        assert (s.attackers[0].targets is None) == bool(k // 4 % 2)  # one, then all
+    presets = [s.dynamics.preset for _, s, _ in families["quadrotor"]]
+    assert presets == ["tello", "tello", "crazyflie", "crazyflie", "tello", "tello"]
 
 
 def _law_script():
@@ -113,23 +132,48 @@ def _law_script():
     return mod
 
 
-def test_law_validation_means_each_set_and_picks_the_lowest_over_all_twenty():
+def _fake_scores(per_controller: dict[str, tuple[float, float]]):
+    return {c: {**{n: {"formation_error": base, "collision_rate": 0.0}
+                   for n in VALIDATION_SCENARIOS},
+                **{n: {"formation_error": ext, "collision_rate": 0.0}
+                   for n in VALIDATION_EXTENSION}}
+            for c, (base, ext) in per_controller.items()}
+
+
+def test_law_validation_means_each_set_and_picks_the_lowest_among_the_candidates():
     mod = _law_script()
-    # a: 0.1 on the base, 0.4 on the extension; b: 0.2 on both: b has the lower mean over
-    # the twenty (0.2 against 0.22) although a wins the base set
-    scores = {c: {**{n: {"formation_error": base, "collision_rate": 0.0}
-                     for n in VALIDATION_SCENARIOS},
-                  **{n: {"formation_error": ext, "collision_rate": 0.0}
-                     for n in VALIDATION_EXTENSION}}
-              for c, base, ext in (("a", 0.1, 0.4), ("b", 0.2, 0.2))}
-    mean = mod.means(scores)
+    # a: 0.1 on the base, 0.4 on the extension; b: 0.2 on both; c: best everywhere, but
+    # not a candidate
+    mean = mod.means(_fake_scores({"a": (0.1, 0.4), "b": (0.2, 0.2), "c": (0.0, 0.0)}))
+    n_base, n_ext = len(VALIDATION_SCENARIOS), len(VALIDATION_EXTENSION)
     assert abs(mean["a"]["base"] - 0.1) < 1e-12 and abs(mean["a"]["extension"] - 0.4) < 1e-12
-    assert abs(mean["a"]["all"] - (12 * 0.1 + 8 * 0.4) / 20) < 1e-12
-    assert mod.pick(mean) == "b"
+    assert abs(mean["a"]["all"] - (n_base * 0.1 + n_ext * 0.4) / (n_base + n_ext)) < 1e-12
+    assert mod.pick(mean) == "c"
+    assert mod.pick(mean, ["a", "b"]) == "b"  # b wins over both sets, a only the base
 
 
-def test_law_validation_flies_a_law_on_a_scenario():
-    res = _law_script().score(["displacement"], ["valx-00"], episodes=1, seed=500)
-    m = res["displacement"]["valx-00"]
-    assert set(m) == {"formation_error", "collision_rate"}
-    assert 0.0 < m["formation_error"] < 10.0 and 0.0 <= m["collision_rate"] <= 1.0
+def test_law_validation_merges_an_earlier_run_and_refuses_another_seed(tmp_path, monkeypatch,
+                                                                       capsys):
+    mod = _law_script()
+    fake = _fake_scores({"a": (0.1, 0.4), "b": (0.2, 0.2)})
+    monkeypatch.setattr(mod, "score", lambda names, *a, **k: {n: fake[n] for n in names})
+    first, both = tmp_path / "a.json", tmp_path / "ab.json"
+    assert mod.main(["--controllers", "a", "--json", str(first)]) == 0
+    assert mod.main(["--controllers", "b", "--merge", str(first), "--candidates", "a,b",
+                     "--json", str(both)]) == 0
+    out = json.loads(both.read_text())
+    assert out["pick"] == "b" and set(out["scores"]) == {"a", "b"} and out["commit"]
+    assert "pick" in capsys.readouterr().out
+    assert mod.main(["--controllers", "b", "--merge", str(first), "--seed", "7"]) == 2
+    assert mod.main(["--controllers", "b", "--candidates", "a"]) == 2  # not scored
+
+
+def test_law_validation_tells_a_predicting_law_from_a_plain_one_under_a_delay():
+    # valx-02: 2-10 steps of command delay. relay-ahead predicts through it and
+    # relay-reference does not (docs/design.md, "Predicting through the delays"): about
+    # 0.011 against 0.131 m. A scorer that ignored the controller would tie them.
+    res = _law_script().score(["relay-reference", "relay-ahead"], ["valx-02"], episodes=2,
+                              seed=500)
+    plain, ahead = (res[c]["valx-02"]["formation_error"] for c in ("relay-reference",
+                                                                   "relay-ahead"))
+    assert ahead < 0.25 * plain

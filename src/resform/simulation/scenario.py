@@ -50,8 +50,9 @@ TRAINING_SCENARIOS = ("train", "train-tilt", "train-tilt30", "train-blackout")
 #: the seven missions (docs/scenarios.md, "Validation scenarios").
 VALIDATION_SCENARIOS = tuple(f"val-{k:02d}" for k in range(12))
 #: Its off-paper extension (issue 14): the edge of sensing, delays and the quadrotor, where
-#: the learning-free laws differ; ``resform compare --validation extended`` adds it.
-VALIDATION_EXTENSION = tuple(f"valx-{k:02d}" for k in range(8))
+#: the learning-free laws differ (``scripts/law_validation.py`` scores them on both sets;
+#: ``resform compare`` selects on the twelve alone, so that its reports stay comparable).
+VALIDATION_EXTENSION = tuple(f"valx-{k:02d}" for k in range(24))
 #: The randomised training scenarios (scripts/make_dr_pool.py), members of ``train-dr``.
 DR_SCENARIOS = tuple(f"dr-{k:02d}" for k in range(16))
 #: Built-in training pools (``scenarios/pools/``): several scenarios trained on in turn
