@@ -10,13 +10,16 @@ at the comparison protocol's validation seed. It prints e_f per scenario, the me
 each set and over both, and the pick: of the ``--candidates`` (default: every controller),
 the one with the lowest mean e_f over both sets. No evaluation mission or robustness cell
 takes part, so the pick can be judged on them afterwards. ``--merge`` adds the scores of
-an earlier ``--json`` (same seed and episodes; two processes can split the controllers).
+an earlier ``--json`` (same seed, episodes and scenario files, no controller twice; two
+processes can split the controllers, and ``--controllers ""`` only joins). The JSON records
+each controller's commit, read when its run started.
 Any controller name ``resform eval`` takes works (learned ones need their policy).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import sys
@@ -66,35 +69,67 @@ def pick(mean: dict[str, dict[str, float]], candidates: Sequence[str] | None = N
     return min(names, key=lambda n: mean[n]["all"])
 
 
+def scenario_digest(scenarios: Sequence[str]) -> str:
+    """A hash of the scenarios' files, so that a merge refuses a regenerated set."""
+    from importlib import resources
+
+    h = hashlib.sha256()
+    folder = resources.files("resform.simulation").joinpath("scenarios/validation")
+    for name in scenarios:
+        h.update(name.encode() + b"\0" + folder.joinpath(f"{name}.toml").read_bytes())
+    return h.hexdigest()[:16]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    from resform.provenance import git_commit
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--controllers", required=True, help="comma-separated controller names")
-    ap.add_argument("--episodes", type=int, default=10)
-    ap.add_argument("--seed", type=int, default=VALIDATION_SEED)
+    ap.add_argument("--controllers", default="",
+                    help="comma-separated controller names to fly (may be empty with --merge)")
     ap.add_argument("--candidates", help="comma-separated controllers the pick is made among "
                     "(default: all of them)")
+    ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=VALIDATION_SEED)
     ap.add_argument("--json", help="write the scores and means here")
     ap.add_argument("--merge", action="append", default=[],
                     help="an earlier --json whose controllers join these (repeatable)")
     a = ap.parse_args(argv)
-    names = [c for c in a.controllers.split(",") if c]
+    commit = git_commit()  # the code that flies, read before the run
     scenarios = (*VALIDATION_SCENARIOS, *VALIDATION_EXTENSION)
-    scores = score(names, scenarios, a.episodes, a.seed)
-    for path in a.merge:
+    digest = scenario_digest(scenarios)
+    olds = []
+    for path in a.merge:  # checked before any flight, so a bad file costs nothing
         with open(path) as f:
             old = json.load(f)
         if (old["seed"], old["episodes"]) != (a.seed, a.episodes) or any(
-                set(per) != set(scenarios) for per in old["scores"].values()):
+                set(per) != set(scenarios) for per in old["scores"].values()) or (
+                old.get("scenario_digest", digest) != digest):
             print(f"--merge {path}: another seed, episode count or scenario set",
                   file=sys.stderr)
             return 2
-        scores.update({c: per for c, per in old["scores"].items() if c not in scores})
-    names = list(scores)
-    candidates = [c for c in a.candidates.split(",") if c] if a.candidates else names
-    unknown = [c for c in candidates if c not in scores]
+        olds.append(old)
+    names = [c for c in a.controllers.split(",") if c]
+    seen = list(names)
+    for old in olds:
+        twice = [c for c in old["scores"] if c in seen]
+        if twice:
+            print(f"--merge: {twice} scored twice", file=sys.stderr)
+            return 2
+        seen += list(old["scores"])
+    if not seen:
+        print("nothing to score: give --controllers or --merge", file=sys.stderr)
+        return 2
+    candidates = [c for c in (a.candidates or "").split(",") if c] or seen
+    unknown = [c for c in candidates if c not in seen]
     if unknown:
         print(f"--candidates: not scored: {unknown}", file=sys.stderr)
         return 2
+    scores = score(names, scenarios, a.episodes, a.seed)
+    commits = {c: commit for c in names}
+    for old in olds:
+        scores.update(old["scores"])
+        commits.update(old.get("commits") or {c: old["commit"] for c in old["scores"]})
+    names = list(scores)
     bad = [(c, s) for c in scores for s, m in scores[c].items()
            if not all(math.isfinite(v) for v in m.values())]
     if bad:
@@ -113,12 +148,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     chosen = pick(mean, candidates)
     print(f"pick (lowest mean over all {len(scenarios)}, of {', '.join(candidates)}): {chosen}")
     if a.json:
-        from resform.provenance import git_commit
-
         with open(a.json, "w") as f:
-            json.dump({"seed": a.seed, "episodes": a.episodes, "commit": git_commit(),
-                       "candidates": candidates, "scores": scores, "means": mean,
-                       "pick": chosen}, f, indent=1)
+            json.dump({"seed": a.seed, "episodes": a.episodes, "scenario_digest": digest,
+                       "commits": commits, "candidates": candidates, "scores": scores,
+                       "means": mean, "pick": chosen}, f, indent=1)
     return 0
 
 

@@ -26,7 +26,8 @@ differ from each other:
 six trajectory types: a formation at the edge of sensing (spacing 0.70-0.78 m, a relay
 within reach, and 0.82-1.0 m, blind, in turn; d_c = 0.8 m), a measurement delay, a command
 delay (2-10 steps) and the quadrotor (Tello and Crazyflie). Every jammer covers its target
-at the start (its first version did not: two of its eight scenarios carried no attack).
+at the start, or for "all" at least the nearest follower (its first version did not: two of
+its eight scenarios carried no attack).
 """
 
 from __future__ import annotations
@@ -168,8 +169,9 @@ def extension_text(index: int, rng: random.Random) -> str:
     # m, where a jammed follower can still reach a relay, and 0.82-1.0 m, where it is
     # blind, in turn; a jammer on one follower), a measurement delay and a command delay
     # (2-10 steps), and the quadrotor (Tello, Tello, Crazyflie, Crazyflie, ...). Outside
-    # the edge family one follower is jammed, then every follower in range, in turn. Every
-    # jammer covers its target at the start (_covering_threat).
+    # the edge family one follower is jammed, then every follower in range, in turn. A
+    # jammer covers its target at the start, or for "all" at least the nearest follower
+    # (_covering_threat; the test checks it for the shipped files).
     from resform.simulation.formations import shape_offsets
 
     family = EXTENSION_FAMILIES[index % len(EXTENSION_FAMILIES)]

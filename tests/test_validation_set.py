@@ -88,7 +88,7 @@ def test_the_extension_crosses_four_families_with_six_paths_and_none_of_the_miss
         assert (t.type, tuple(sorted(t.params.items()))) not in geometry
         (a,) = s.attackers
         assert a.kind == "dos"
-        # the jammer covers its target (every follower near the leader for "all") at the
+        # the jammer covers its target (for "all": at least the nearest follower) at the
         # start, wherever the ball spawns put the leader (0.3 m) and the follower (0.15 m)
         slots = range(s.n_followers) if a.targets is None else a.targets
         start = min(math.dist(a.position, [c + o for c, o in zip(s.leader_spawn.center,
@@ -142,30 +142,58 @@ def _fake_scores(per_controller: dict[str, tuple[float, float]]):
 
 def test_law_validation_means_each_set_and_picks_the_lowest_among_the_candidates():
     mod = _law_script()
-    # a: 0.1 on the base, 0.4 on the extension; b: 0.2 on both; c: best everywhere, but
-    # not a candidate
-    mean = mod.means(_fake_scores({"a": (0.1, 0.4), "b": (0.2, 0.2), "c": (0.0, 0.0)}))
+    # a: 0.0 on the base, 0.25 on the extension; b: 0.3 and 0.2: a wins over all 36, b on
+    # the extension alone; c: best everywhere, but not a candidate
+    mean = mod.means(_fake_scores({"a": (0.0, 0.25), "b": (0.3, 0.2), "c": (0.0, 0.0)}))
     n_base, n_ext = len(VALIDATION_SCENARIOS), len(VALIDATION_EXTENSION)
-    assert abs(mean["a"]["base"] - 0.1) < 1e-12 and abs(mean["a"]["extension"] - 0.4) < 1e-12
-    assert abs(mean["a"]["all"] - (n_base * 0.1 + n_ext * 0.4) / (n_base + n_ext)) < 1e-12
+    assert abs(mean["b"]["base"] - 0.3) < 1e-12 and abs(mean["b"]["extension"] - 0.2) < 1e-12
+    assert abs(mean["b"]["all"] - (n_base * 0.3 + n_ext * 0.2) / (n_base + n_ext)) < 1e-12
     assert mod.pick(mean) == "c"
-    assert mod.pick(mean, ["a", "b"]) == "b"  # b wins over both sets, a only the base
+    assert mod.pick(mean, ["a", "b"]) == "a"  # over all 36, not over the extension
+    assert mod.pick(mod.means(_fake_scores({"x": (0.1, 0.1), "y": (0.1, 0.1)})),
+                    ["y", "x"]) == "y"  # a tie goes to the first candidate
 
 
-def test_law_validation_merges_an_earlier_run_and_refuses_another_seed(tmp_path, monkeypatch,
-                                                                       capsys):
+def test_law_validation_merges_an_earlier_run_and_refuses_what_does_not_fit(
+        tmp_path, monkeypatch, capsys):
     mod = _law_script()
-    fake = _fake_scores({"a": (0.1, 0.4), "b": (0.2, 0.2)})
-    monkeypatch.setattr(mod, "score", lambda names, *a, **k: {n: fake[n] for n in names})
+    fake = _fake_scores({"a": (0.0, 0.25), "b": (0.3, 0.2)})
+    flown = []
+    monkeypatch.setattr(mod, "score", lambda names, *a, **k: (
+        flown.extend(names), {n: fake[n] for n in names})[1])
     first, both = tmp_path / "a.json", tmp_path / "ab.json"
     assert mod.main(["--controllers", "a", "--json", str(first)]) == 0
     assert mod.main(["--controllers", "b", "--merge", str(first), "--candidates", "a,b",
                      "--json", str(both)]) == 0
     out = json.loads(both.read_text())
-    assert out["pick"] == "b" and set(out["scores"]) == {"a", "b"} and out["commit"]
+    assert out["pick"] == "a" and set(out["scores"]) == {"a", "b"}
+    assert set(out["commits"]) == {"a", "b"} and out["scenario_digest"]
     assert "pick" in capsys.readouterr().out
+    # refused before anything flies: another seed, another episode count, another scenario
+    # set (a regenerated file), a controller scored twice, a candidate never scored
+    flown.clear()
     assert mod.main(["--controllers", "b", "--merge", str(first), "--seed", "7"]) == 2
-    assert mod.main(["--controllers", "b", "--candidates", "a"]) == 2  # not scored
+    assert mod.main(["--controllers", "b", "--merge", str(first), "--episodes", "3"]) == 2
+    changed = json.loads(first.read_text())
+    changed["scenario_digest"] = "0" * 16
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps(changed))
+    assert mod.main(["--controllers", "b", "--merge", str(other)]) == 2
+    assert mod.main(["--controllers", "a", "--merge", str(first)]) == 2
+    assert mod.main(["--controllers", "b", "--candidates", "a"]) == 2
+    assert flown == []
+    # --controllers "" only joins
+    assert mod.main(["--controllers", "", "--merge", str(both)]) == 0 and flown == []
+
+
+def test_law_validation_writes_nothing_for_a_non_finite_metric(tmp_path, monkeypatch):
+    mod = _law_script()
+    fake = _fake_scores({"a": (0.0, 0.25)})
+    fake["a"]["valx-00"]["formation_error"] = float("nan")
+    monkeypatch.setattr(mod, "score", lambda names, *a, **k: fake)
+    out = tmp_path / "a.json"
+    assert mod.main(["--controllers", "a", "--json", str(out)]) == 1
+    assert not out.exists()
 
 
 def test_law_validation_tells_a_predicting_law_from_a_plain_one_under_a_delay():
