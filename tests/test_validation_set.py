@@ -19,12 +19,16 @@ from resform.simulation.scenario import (
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _script():
-    spec = importlib.util.spec_from_file_location(
-        "make_validation_set", ROOT / "scripts" / "make_validation_set.py")
+def _load(name: str):
+    """The repo script ``scripts/NAME.py`` as a module (scripts are not a package)."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def _script():
+    return _load("make_validation_set")
 
 
 def test_shipped_files_are_what_the_script_writes():
@@ -125,11 +129,7 @@ def test_the_extension_crosses_four_families_with_six_paths_and_none_of_the_miss
 
 
 def _law_script():
-    spec = importlib.util.spec_from_file_location(
-        "law_validation", ROOT / "scripts" / "law_validation.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return _load("law_validation")
 
 
 def _fake_scores(per_controller: dict[str, tuple[float, float]]):
