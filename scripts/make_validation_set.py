@@ -158,7 +158,13 @@ def _covering_threat(rng: random.Random, target: int | None, offsets,
                                                                        strict=True))
     x, y = (_r(c + rng.uniform(-0.5, 0.5)) for c in base[:2])
     z = _r(base[2] - rng.uniform(0.3, 0.8))
-    head = f"[[attackers]]\nposition = [{x}, {y}, {z}]\nrange = {_r(rng.uniform(1.5, 3.0))}\n"
+    # the range drawn, raised where the worst corner of the two spawn balls would leave the
+    # target (for "all": every follower) out of it; the placement alone allows 1.52 m
+    slots = range(len(offsets)) if target is None else (target,)
+    need = min(math.dist((x, y, z), [c + o for c, o in zip(centre, offsets[i], strict=True)])
+               for i in slots) + 0.3 + 0.15
+    reach = max(_r(rng.uniform(1.5, 3.0)), math.ceil(need * 100) / 100)
+    head = f"[[attackers]]\nposition = [{x}, {y}, {z}]\nrange = {reach}\n"
     return head + ('targets = "all"\n' if target is None else f"targets = [{target}]\n")
 
 
@@ -182,9 +188,10 @@ def extension_text(index: int, rng: random.Random) -> str:
         rng, index, spacings=spacings, traj_type=TRAJECTORIES[rnd % len(TRAJECTORIES)])
     offsets = shape_offsets(kind, n, spacing)
     if family == "edge":
-        # the target: any follower when every slot is blind, else one whose nearest slot is
-        # within relay-reach's d_c - 2 cm (a grid of 3 has one slot 1.12 spacings away)
-        pool = [i for i in range(n) if blind or _nearest_slot(offsets, i) <= 0.78]
+        # the target: a follower whose nearest slot is beyond d_c when blind, else within
+        # relay-reach's d_c - 2 cm (a grid of 3 has one slot 1.12 spacings away)
+        gaps = [_nearest_slot(offsets, i) for i in range(n)]
+        pool = [i for i, g in enumerate(gaps) if (g > 0.8 if blind else g <= 0.78)]
         target: int | None = pool[rng.randrange(len(pool))]
     else:
         target = rng.randrange(n) if rnd % 2 == 0 else None
