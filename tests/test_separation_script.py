@@ -1,0 +1,69 @@
+"""scripts/separation.py's push: known answers, and the wrapper on a law."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import torch
+
+from resform.evaluation.controllers import make_controller
+from resform.evaluation.rollout import Simulator
+from resform.simulation.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _sep():
+    spec = importlib.util.spec_from_file_location("separation",
+                                                  ROOT / "scripts" / "separation.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_push_is_away_from_close_neighbours_only_and_bounded():
+    sep = _sep()
+    # one neighbour 0.15 m east (half of d_safe = 0.3): 1 m/s west; one at 0.5 m: nothing;
+    # a masked one at 0.01 m: nothing
+    rel = torch.tensor([[[[0.15, 0.0, 0.0], [0.5, 0.0, 0.0], [0.01, 0.0, 0.0]]]])
+    mask = torch.tensor([[[True, True, False]]])
+    push = sep.separation_velocity(rel, mask, 0.3)
+    assert torch.allclose(push, torch.tensor([[[-1.0, 0.0, 0.0]]]), atol=1e-6)
+    # two opposite neighbours cancel; the third, 0.01 m north, pushes (0.29 / 0.3) * 2 m/s
+    # south
+    rel = torch.tensor([[[[0.01, 0.0, 0.0], [-0.01, 0.0, 0.0], [0.0, 0.01, 0.0]]]])
+    push = sep.separation_velocity(rel, torch.ones(1, 1, 3, dtype=torch.bool), 0.3)
+    assert torch.allclose(push, torch.tensor([[[0.0, -0.29 / 0.3 * 2.0, 0.0]]]), atol=1e-5)
+    # three on the same side: 5.8 m/s summed, clipped to the gain, 2 m/s, still west
+    rel = torch.tensor([[[[0.01, 0.0, 0.0], [0.01, 0.001, 0.0], [0.01, -0.001, 0.0]]]])
+    push = sep.separation_velocity(rel, torch.ones(1, 1, 3, dtype=torch.bool), 0.3)
+    assert abs(float(torch.linalg.vector_norm(push)) - sep.K_SEP) < 1e-5
+    assert float(push[0, 0, 0]) < -1.99
+
+
+def test_the_wrapper_changes_nothing_when_no_one_is_close():
+    sep = _sep()
+    scen = load_scenario("circle")  # slots 0.5 m or more apart, beyond d_safe = 0.3 m
+    out = Simulator(scen, seed=0).reset(2)
+    law = make_controller("relay-reach", scen, None)
+    wrapped = sep.Separated(make_controller("relay-reach", scen, None), scen)
+    assert torch.equal(law(out.meas, out.obs), wrapped(out.meas, out.obs))
+
+
+def test_the_wrapper_adds_the_push_to_the_command():
+    sep = _sep()
+    scen = load_scenario("circle")
+    out = Simulator(scen, seed=0).reset(2)
+    # every follower senses one drone 0.15 m east of it and nothing else: 1 m/s west
+    rel = torch.zeros_like(out.meas.nbr_rel)
+    rel[..., 0, 0] = 0.15
+    mask = torch.zeros_like(out.meas.nbr_mask)
+    mask[..., 0] = True
+    meas = out.meas._replace(nbr_rel=rel, nbr_mask=mask)
+    plain = make_controller("relay-reach", scen, None)(meas, out.obs)
+    wrapped = sep.Separated(make_controller("relay-reach", scen, None), scen)(meas, out.obs)
+    want = plain.clone()
+    want[..., 0] = (want[..., 0] - 1.0 / scen.dynamics.v_max).clamp(-1.0, 1.0)
+    assert torch.allclose(wrapped, want, atol=1e-6)
+    assert not torch.allclose(wrapped, plain)
