@@ -13,8 +13,13 @@ in norm, the command to ``v_max`` per axis. Neighbour sensing is never jammed or
 so the term works in every mode. Both constants are fixed here, not fitted. A law that
 remembers its commands (the predicting laws) remembers its own, without the push.
 
-    python scripts/separation.py validation [--controller relay-reach]
-    python scripts/separation.py cells [--controller relay-reach] [--axes a,b,...]
+``--ahead``: the neighbours' positions are first predicted to when the push acts, through
+the scenario's declared measurement and command delays (``H = D + K`` steps), at their
+measured relative velocity: ``r_ij + (v_j - v_i) H dt`` (the push on stale positions made
+collisions under a sensing delay; ``docs/design.md``, "Separation").
+
+    python scripts/separation.py validation [--controller relay-reach] [--ahead]
+    python scripts/separation.py cells [--controller relay-reach] [--axes a,b,...] [--ahead]
 """
 
 from __future__ import annotations
@@ -54,10 +59,12 @@ def separation_velocity(nbr_rel: torch.Tensor, nbr_mask: torch.Tensor, d_safe: f
 class Separated:
     """``inner`` with :func:`separation_velocity` added to its velocity command."""
 
-    def __init__(self, inner, scenario) -> None:
+    def __init__(self, inner, scenario, ahead: bool = False) -> None:
         self.inner = inner
         self.d_safe = 2.0 * scenario.collision_distance
         self.v_max = scenario.dynamics.v_max
+        steps = scenario.sensing.delay + scenario.actuation.delay if ahead else 0
+        self.lead = steps * scenario.dt  # s from the measurement to the push acting
 
     def reset(self) -> None:
         if hasattr(self.inner, "reset"):
@@ -65,15 +72,17 @@ class Separated:
 
     def __call__(self, meas, obs=None):
         act = self.inner(meas, obs).clone()
-        push = separation_velocity(meas.nbr_rel, meas.nbr_mask, self.d_safe)
+        rel = meas.nbr_rel + (meas.nbr_vel - meas.ego_vel[..., None, :]) * self.lead
+        push = separation_velocity(rel, meas.nbr_mask, self.d_safe)
         act[..., :3] = (act[..., :3] + push / self.v_max).clamp(-1.0, 1.0)
         return act
 
 
-def _run(scen, name: str, seed: int, separated: bool) -> tuple[float, float]:
+def _run(scen, name: str, seed: int, separated: bool, ahead: bool = False
+         ) -> tuple[float, float]:
     ctrl = make_controller(name, scen, None)
     if separated:
-        ctrl = Separated(ctrl, scen)
+        ctrl = Separated(ctrl, scen, ahead)
     s = run_episodes(scen, ctrl, name, episodes=10, seed=seed).summary()
     return float(s["formation_error"]), float(s["collision_rate"])
 
@@ -83,6 +92,8 @@ def main() -> None:
     ap.add_argument("part", choices=("validation", "cells"))
     ap.add_argument("--controller", default="relay-reach")
     ap.add_argument("--axes", default=",".join(AXIS_NAMES))
+    ap.add_argument("--ahead", action="store_true",
+                    help="predict the neighbours through the declared delays first")
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.part == "validation":
@@ -93,10 +104,11 @@ def main() -> None:
                  for c in build_cells(args.axes.split(","))]
     rows = []
     for name, scen, seed in cases:
-        plain, sep = _run(scen, args.controller, seed, False), _run(scen, args.controller,
-                                                                  seed, True)
+        plain = _run(scen, args.controller, seed, False)
+        sep = _run(scen, args.controller, seed, True, args.ahead)
         rows.append((plain, sep))
-        print(f"{name:36s} {args.controller} {plain[0]:.4f} (cr {plain[1]:.3f})  separated "
+        print(f"{name:36s} {args.controller} {plain[0]:.4f} (cr {plain[1]:.3f})  separated"
+              f"{' ahead' if args.ahead else ''} "
               f"{sep[0]:.4f} (cr {sep[1]:.3f})", flush=True)
     p, s = np.array([r[0] for r in rows]), np.array([r[1] for r in rows])
     print(f"mean over {len(rows)}: {args.controller} e_f {p[:, 0].mean():.4f} cr "
