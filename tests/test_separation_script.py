@@ -67,3 +67,27 @@ def test_the_wrapper_adds_the_push_to_the_command():
     want[..., 0] = (want[..., 0] - 1.0 / scen.dynamics.v_max).clamp(-1.0, 1.0)
     assert torch.allclose(wrapped, want, atol=1e-6)
     assert not torch.allclose(wrapped, plain)
+
+
+def test_ahead_pushes_away_from_where_the_neighbour_will_be():
+    sep = _sep()
+    scen = load_scenario("valx-01")  # a declared measurement delay
+    assert scen.sensing.delay > 0
+    out = Simulator(scen, seed=0).reset(2)
+    # one drone 0.5 m east (beyond d_safe), closing at 1 m/s: in 0.35 s it is 0.15 m away
+    rel = torch.zeros_like(out.meas.nbr_rel)
+    rel[..., 0, 0] = 0.5
+    vel = out.meas.ego_vel[..., None, :].expand_as(out.meas.nbr_vel).clone()
+    vel[..., 0, 0] -= 1.0
+    mask = torch.zeros_like(out.meas.nbr_mask)
+    mask[..., 0] = True
+    meas = out.meas._replace(nbr_rel=rel, nbr_vel=vel, nbr_mask=mask)
+    plain = make_controller("relay-reach", scen, None)(meas, out.obs)
+    now = sep.Separated(make_controller("relay-reach", scen, None), scen)
+    assert now.lead == 0.0 and torch.allclose(now(meas, out.obs), plain)
+    ahead = sep.Separated(make_controller("relay-reach", scen, None), scen, ahead=True)
+    assert abs(ahead.lead - scen.sensing.delay * scen.dt) < 1e-12
+    ahead.lead = 0.35
+    want = plain.clone()
+    want[..., 0] = (want[..., 0] - 1.0 / scen.dynamics.v_max).clamp(-1.0, 1.0)
+    assert torch.allclose(ahead(meas, out.obs), want, atol=1e-5)
