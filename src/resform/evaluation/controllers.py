@@ -6,7 +6,9 @@ Classical controllers are built from the scenario; learned ones (``gat``, ``ppo`
 :mod:`resform.control.spoofing` (``guard-gat``, ``guard-pred-displacement``, ...).
 ``ahead-<name>`` flies a controller whose backbone is ``relay-sensed``'s law (the shipped
 ``gat-dr``, or ``relay-sensed`` itself) with ``relay-ahead``'s law in its place
-(:class:`resform.control.classical.AheadController`).
+(:class:`resform.control.classical.AheadController`). ``sep-<name>`` is any of them with a
+push away from sensed neighbours closer than twice the collision distance
+(:mod:`resform.control.separation`; simulation only).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from resform.control.classical import CLASSICAL, AheadController, RelaySensedController
+from resform.control.separation import Separated
 from resform.control.spoofing import SpoofGuard
 from resform.evaluation.rollout import Controller
 from resform.simulation.scenario import Scenario
@@ -33,6 +36,8 @@ ESTIMATOR_NAMES = ("est-displacement",)
 GUARD = "guard-"
 #: ``AHEAD + name``: controller ``name``, on ``relay-sensed``'s law, on ``relay-ahead``'s.
 AHEAD = "ahead-"
+#: ``SEP + name``: controller ``name`` with the separation push.
+SEP = "sep-"
 DISPLAY = {"distance": "Distance", "displacement": "Displacement", "angle": "Angle",
            "nbr-displacement": "Nbr-displacement", "pred-displacement": "Pred-displacement",
            "relay-displacement": "Relay-displacement", "relay-reference": "Relay-reference",
@@ -80,6 +85,8 @@ def available_controllers(general: bool = False) -> list[str]:
 def make_controller(name: str, scenario: Scenario, policy_dir: str | Path | None = None
                     ) -> Controller:
     """Build controller ``name`` for ``scenario`` (``policy_dir`` for a user's own run)."""
+    if name.startswith(SEP):
+        return Separated(make_controller(name[len(SEP):], scenario, policy_dir), scenario)
     if name.startswith(GUARD):
         return SpoofGuard(make_controller(name[len(GUARD):], scenario, policy_dir), scenario.dt)
     if name.startswith(AHEAD):
@@ -112,7 +119,8 @@ def make_controller(name: str, scenario: Scenario, policy_dir: str | Path | None
     raise UnknownControllerError(
         f"unknown controller '{name}' (known: "
         f"{', '.join(CLASSICAL_NAMES + EXTRA_CLASSICAL + ESTIMATOR_NAMES + LEARNED_NAMES)}, "
-        f"{', '.join(GENERAL_NAMES)}, {GUARD}<any of them>, or {AHEAD}gat-dr / "
+        f"{', '.join(GENERAL_NAMES)}, {GUARD}<any of them>, {SEP}<any of them>, or "
+        f"{AHEAD}gat-dr / "
         f"{AHEAD}relay-sensed)")
 
 

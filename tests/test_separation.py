@@ -1,25 +1,24 @@
-"""scripts/separation.py's push: known answers, and the wrapper on a law."""
+"""The separation push (resform.control.separation): known answers, the wrapper on a law,
+and ``sep-<name>``."""
 
 from __future__ import annotations
 
 import importlib.util
 from pathlib import Path
 
+import pytest
 import torch
 
-from resform.evaluation.controllers import make_controller
-from resform.evaluation.rollout import Simulator
+from resform.control import separation
+from resform.evaluation.controllers import UnknownControllerError, make_controller
+from resform.evaluation.rollout import Simulator, run_episodes
 from resform.simulation.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _sep():
-    spec = importlib.util.spec_from_file_location("separation",
-                                                  ROOT / "scripts" / "separation.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return separation
 
 
 def test_the_push_is_away_from_close_neighbours_only_and_bounded():
@@ -83,11 +82,35 @@ def test_ahead_pushes_away_from_where_the_neighbour_will_be():
     mask[..., 0] = True
     meas = out.meas._replace(nbr_rel=rel, nbr_vel=vel, nbr_mask=mask)
     plain = make_controller("relay-reach", scen, None)(meas, out.obs)
-    now = sep.Separated(make_controller("relay-reach", scen, None), scen)
+    now = sep.Separated(make_controller("relay-reach", scen, None), scen, ahead=False)
     assert now.lead == 0.0 and torch.allclose(now(meas, out.obs), plain)
-    ahead = sep.Separated(make_controller("relay-reach", scen, None), scen, ahead=True)
+    ahead = sep.Separated(make_controller("relay-reach", scen, None), scen)  # the default
     assert abs(ahead.lead - scen.sensing.delay * scen.dt) < 1e-12
     ahead.lead = 0.35
     want = plain.clone()
     want[..., 0] = (want[..., 0] - 1.0 / scen.dynamics.v_max).clamp(-1.0, 1.0)
     assert torch.allclose(ahead(meas, out.obs), want, atol=1e-5)
+
+
+def test_sep_name_wraps_any_controller_and_flies():
+    scen = load_scenario("valx-05")  # every follower jammed, a sensing delay, collisions
+    ctrl = make_controller("sep-relay-reach", scen)
+    assert isinstance(ctrl, separation.Separated) and ctrl.lead > 0
+    assert isinstance(make_controller("sep-guard-displacement", scen).inner.inner,
+                      type(make_controller("displacement", scen)))
+    with pytest.raises(UnknownControllerError, match="sep-<any of them>"):
+        make_controller("sep-no-such-law", scen)
+    # the measurement's case: fewer collisions than the law alone (10 episodes at seed 500
+    # gave cr 0.047 -> 0.000, docs/separation_ahead_validation.txt)
+    plain = run_episodes(scen, make_controller("relay-reach", scen), "p", episodes=10,
+                         seed=500).summary()["collision_rate"]
+    sep = run_episodes(scen, ctrl, "s", episodes=10, seed=500).summary()["collision_rate"]
+    assert sep < plain
+
+
+def test_the_script_reproduces_through_the_package():
+    spec = importlib.util.spec_from_file_location("separation_script",
+                                                  ROOT / "scripts" / "separation.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.Separated is separation.Separated
