@@ -114,3 +114,17 @@ def test_the_script_reproduces_through_the_package():
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     assert mod.Separated is separation.Separated
+
+
+def test_flight_refuses_sep_by_name():
+    import dataclasses
+
+    from resform.deployment.errors import FlightError
+    from resform.deployment.flight_config import load_flight_config
+    from resform.deployment.policy import load_flight_policy
+
+    cfg = load_flight_config("paper_flight_fake")
+    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy,
+                                                              source="sep-relay-reach"))
+    with pytest.raises(FlightError, match="simulation only.*fly 'relay-reach'"):
+        load_flight_policy(cfg)

@@ -179,6 +179,10 @@ def load_flight_policy(cfg: FlightConfig) -> OnnxPolicy | LawPolicy:
     ``relay-reach`` and ``relay-judge`` predict ``control.law_latency`` ahead, the last three
     keep a neighbour inside ``formation.comm_range``) or an ONNX policy
     (:func:`resolve_policy_onnx`; a ``law`` input, too, takes ``control.law_tau``)."""
+    if str(cfg.policy.source).startswith("sep-"):  # resform.control.separation
+        raise FlightError(f"policy '{cfg.policy.source}': the separation push (sep-<name>) "
+                          "runs in simulation only, not yet in flight; fly "
+                          f"'{str(cfg.policy.source)[4:]}' without it")
     if cfg.policy.source in LAWS:
         ahead = round(cfg.control.law_latency * cfg.control.control_hz) \
             if LAWS[cfg.policy.source].ahead else 0
