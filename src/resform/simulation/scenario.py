@@ -563,6 +563,18 @@ def scenario_to_dict(s: Scenario) -> dict:
     return _to_dict(s)
 
 
+def _builtin_folder(name: str) -> str | None:
+    """The folder under ``scenarios/`` that holds built-in scenario ``name`` ("" for the
+    top level), or ``None`` when ``name`` is not built in."""
+    if name in VALIDATION_SCENARIOS or name in VALIDATION_EXTENSION:
+        return "validation/"
+    if name in DR_SCENARIOS:
+        return "train-dr/"
+    if name in BUILTIN_MISSIONS or name in TRAINING_SCENARIOS:
+        return ""
+    return None
+
+
 def load_scenario(source: str | Path) -> Scenario:
     """Load a scenario by built-in mission name or from a TOML file path.
 
@@ -570,10 +582,8 @@ def load_scenario(source: str | Path) -> Scenario:
         ScenarioError: unknown name, unreadable file, TOML syntax error, or a bad field.
     """
     src = str(source)
-    if (src in BUILTIN_MISSIONS or src in TRAINING_SCENARIOS or src in VALIDATION_SCENARIOS
-            or src in VALIDATION_EXTENSION or src in DR_SCENARIOS):
-        sub = ("validation/" if src in VALIDATION_SCENARIOS or src in VALIDATION_EXTENSION else
-               "train-dr/" if src in DR_SCENARIOS else "")
+    sub = _builtin_folder(src)
+    if sub is not None:
         text = resources.files("resform.simulation").joinpath(
             f"scenarios/{sub}{src}.toml").read_text()
         name, where = src, f"{src}.toml"
@@ -632,8 +642,7 @@ def load_training_pool(source: str | Path) -> list[Scenario]:
                             "of scenario names or files")
     out = []
     for m in members:
-        builtin = (m in BUILTIN_MISSIONS or m in TRAINING_SCENARIOS or m in VALIDATION_SCENARIOS
-                   or m in VALIDATION_EXTENSION or m in DR_SCENARIOS)
+        builtin = _builtin_folder(m) is not None
         out.append(load_scenario(m if builtin or base is None else base / m))
     dts = {sc.dt for sc in out}
     if len(dts) > 1:
