@@ -15,11 +15,14 @@ the poses to the commands being ready), of the whole tick including the log reco
 the share of the observation code and of onnxruntime (timed in isolation on the same
 inputs).
 
-    python benchmarks/flight_latency.py [--ticks 5000] [--policy gat|PATH.onnx|relay-reference]
-                                         [--law-latency S] [--json FILE]
+    python benchmarks/flight_latency.py [--ticks 5000]
+        [--policy gat|PATH.onnx|relay-reference|sep-relay-reach|...] [--law-latency S]
+        [--json FILE]
 
-``--law-latency``: ``control.law_latency`` (s) for ``--policy relay-ahead``, which then
-predicts that many control ticks ahead (``resform.control.laws.predict_ahead``).
+``--policy`` is loaded as ``resform fly`` loads ``policy.source``. ``--law-latency``:
+``control.law_latency`` (s), which the predicting laws (``relay-ahead``, ...) predict that
+many control ticks ahead (``resform.control.laws.predict_ahead``) and ``sep-<name>``'s push
+takes as its lead.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ import os
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -51,15 +55,15 @@ def main(argv: list[str] | None = None) -> int:
                          "(relay-reference, ...; default: gat if shipped, else a linear "
                          "test policy)")
     ap.add_argument("--law-latency", type=float, default=0.0,
-                    help="control.law_latency (s) for relay-ahead (default 0)")
+                    help="control.law_latency (s): the predicting laws' and sep-<name>'s lead "
+                         "(default 0)")
     ap.add_argument("--json", help="write {p50_ms, p99_ms, ...} here")
     args = ap.parse_args(argv)
 
-    from resform.control.laws import LAWS
     from resform.deployment.flight import FlightRuntime
     from resform.deployment.flight_config import load_flight_config
     from resform.deployment.flight_log import FlightLogWriter
-    from resform.deployment.policy import LawPolicy, OnnxPolicy, resolve_policy_onnx
+    from resform.deployment.policy import LawPolicy, OnnxPolicy, load_flight_policy
     from resform.deployment.pose import Pose, PoseSource
     from resform.deployment.safety import DroneStatus
     from resform.learning.locate import shipped_policy_names
@@ -75,14 +79,12 @@ def main(argv: list[str] | None = None) -> int:
         onnx_path = _simple_policy_onnx(tmp / "linear.onnx")
         source = "linear test policy"
     cfg = load_flight_config("paper_flight")
-    if source in LAWS:  # a learning-free law (resform.control.laws), no ONNX
-        ahead = round(args.law_latency * cfg.control.control_hz) if LAWS[source].ahead else 0
-        policy = LawPolicy(source, cfg.control.law_tau, 1.0 / cfg.control.control_hz,
-                           ahead_steps=ahead, comm_range=cfg.comm_range)  # keeping laws
-    else:
-        policy = OnnxPolicy(onnx_path if source == "linear test policy"
-                            else resolve_policy_onnx(source), threads=1,
-                            law_tau=cfg.control.law_tau)
+    if source == "linear test policy":
+        policy = OnnxPolicy(onnx_path, threads=1, law_tau=cfg.control.law_tau)
+    else:  # what `resform fly` loads for policy.source (a law, sep-<name>, an ONNX)
+        cfg = cfg.with_(policy=replace(cfg.policy, source=source),
+                        control=replace(cfg.control, law_latency=args.law_latency))
+        policy = load_flight_policy(cfg)
     base = np.array([0.0, -1.5, 1.0]) + np.asarray(cfg.offsets_all)
     rng = np.random.default_rng(0)
     t0 = time.monotonic()

@@ -19,11 +19,13 @@ def _load(name: str):  # noqa: ANN202
     return mod
 
 
-@pytest.mark.parametrize("policy", ["relay-ahead", "relay-reach", "relay-judge"])
+@pytest.mark.parametrize("policy", ["relay-ahead", "relay-reach", "relay-judge",
+                                    "sep-relay-reach"])
 def test_flight_latency_runs_every_law_kind(tmp_path: Path, policy: str) -> None:
     """A few ticks of ``flight_latency.py`` with a plain law and the two keeping laws that
-    need the sensing range (which the script once failed to pass): it exits 0 and writes
-    finite percentiles."""
+    need the sensing range (which the script once failed to pass), and one with the
+    separation push (``sep-<name>``, loaded as ``resform fly`` loads it): it exits 0 and
+    writes finite percentiles."""
     out = tmp_path / "lat.json"
     assert _load("flight_latency").main(["--ticks", "30", "--warmup", "5", "--policy", policy,
                                          "--json", str(out)]) == 0

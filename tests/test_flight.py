@@ -735,6 +735,48 @@ def test_nominal_paper_flight_with_relay_reach(rig_factory, name: str) -> None:
     assert res.overruns <= 0.05 * res.ticks
 
 
+#: f3's slot 0.2 m east of f2's (the paper's f2 at (-0.8, 0.8)), inside the separation
+#: push's 0.3 m; f4, f5 as the paper's
+CLOSE_SLOTS = [[-0.8, 0.8, 0.0], [-0.6, 0.8, 0.0], [0.8, 0.8, 0.0], [0.0, 1.6, 0.0]]
+
+
+def _close_pair_flight(rig_factory, source: str):  # noqa: ANN001, ANN202
+    """The paper's nominal mission (one 9 s cycle, its jammer on f2) on ``CLOSE_SLOTS``,
+    ``policy.source = source`` loaded by the runtime: the result, the f2-f3 distance per
+    mission tick and the mean formation error per follower."""
+    rig = rig_factory(natnet=True, mission={"duration": 9.0},
+                      formation={"offsets": CLOSE_SLOTS}, policy={"source": source})
+    res = rig.runtime(None, source).run()
+    assert res.reason == "completed", res.events
+    log = read_flight_log(res.log_path)
+    m = log.phase_mask("mission")
+    gap = np.linalg.norm(log.pos[m, 1] - log.pos[m, 2], axis=-1)
+    assert np.isfinite(gap).all() and np.isfinite(log.err[m]).all()
+    mean = log.err[m].mean(axis=0)
+    print(f"{source}: f2-f3 distance min {gap.min():.3f} mean {gap.mean():.3f}; formation "
+          f"error mean {mean.round(3)}")
+    return res, gap, mean
+
+
+def test_sep_relay_reach_keeps_close_slots_apart_in_flight(rig_factory) -> None:
+    """``policy.source = "sep-relay-reach"`` (``relay-reach`` plus the separation push of
+    ``resform.control.separation``, as the simulator's controller) against ``relay-reach``
+    on fakes, with two slots 0.2 m apart: the push holds them further apart, at a cost in
+    those two drones' formation error only.
+
+    Measured (2026-12-24, 3 flights each): f2-f3 distance min 0.253-0.255 m, mean 0.319-0.320
+    with the push; 0.188-0.190 / 0.244 without. Formation error mean f2 0.050-0.051 and f3
+    0.082-0.084 with it, 0.026-0.027 and 0.060-0.061 without; f4, f5 0.023-0.029 either way.
+    Bounds: the minimum distance above 0.23 m and 4 cm above the law's; f4, f5 below 0.06 m.
+    """
+    res, gap, mean = _close_pair_flight(rig_factory, "sep-relay-reach")
+    _, plain_gap, _ = _close_pair_flight(rig_factory, "relay-reach")
+    assert gap.min() > 0.23 and gap.min() > plain_gap.min() + 0.04, (gap.min(),
+                                                                     plain_gap.min())
+    assert (mean[2:] < 0.06).all(), mean
+    assert res.overruns <= 0.05 * res.ticks
+
+
 def test_nominal_paper_flight_with_gat_dr(rig_factory) -> None:
     """The same flight with the shipped ``gat-dr`` (issue 14's general policy: the
     velocity-reference law on the relayed memory, fed exactly ``relay-reference``'s

@@ -116,15 +116,79 @@ def test_the_script_reproduces_through_the_package():
     assert mod.Separated is separation.Separated
 
 
-def test_flight_refuses_sep_by_name():
+def _flight(source: str, **control):  # noqa: ANN202
+    """The paper's flight config with ``policy.source = source``, f3's slot moved to 0.2 m
+    east of f2's (slots may be 0.15 m apart) and ``control`` overrides."""
     import dataclasses
 
-    from resform.deployment.errors import FlightError
     from resform.deployment.flight_config import load_flight_config
+
+    cfg = load_flight_config("paper_flight")
+    offsets = list(cfg.offsets)
+    offsets[1] = (offsets[0][0] + 0.2, offsets[0][1], 0.0)
+    return cfg.with_(offsets=tuple(offsets),
+                     policy=dataclasses.replace(cfg.policy, source=source),
+                     control=dataclasses.replace(cfg.control, **control))
+
+
+def _tick(cfg, vel=None):  # noqa: ANN001, ANN202
+    """One unjammed tick of ``cfg``'s policy with every drone on its slot, hovering at 1 m
+    (``vel``: the drones' velocities, default at rest): the world commands ``[N, 3]``."""
+    import numpy as np
+
+    from resform.deployment.formation import FormationController
     from resform.deployment.policy import load_flight_policy
 
-    cfg = load_flight_config("paper_flight_fake")
-    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy,
-                                                              source="sep-relay-reach"))
-    with pytest.raises(FlightError, match="simulation only.*fly 'relay-reach'"):
-        load_flight_policy(cfg)
+    ctl = FormationController(cfg, load_flight_policy(cfg))
+    ctl.att_targets[:] = False
+    pos = np.array([0.0, -1.5, 1.0]) + np.asarray(cfg.offsets_all)
+    vel = np.zeros_like(pos) if vel is None else vel
+    return ctl.step(pos, vel, np.ones(cfg.n_drones, bool), pos[0], vel[0], np.zeros(3)).cmd
+
+
+def test_flight_flies_sep_with_the_push_on_the_law():
+    """``policy.source = "sep-relay-reach"`` flies ``relay-reach`` plus the simulator's
+    push: two followers on slots 0.2 m apart, at rest, are pushed apart at
+    ``2 (0.3 - 0.2) / 0.3 = 2/3`` m/s, the others not at all; clipped to
+    ``limits.v_max``; the push acts ``control.law_latency`` ahead."""
+    import dataclasses
+
+    import numpy as np
+
+    from resform.deployment.policy import LawPolicy, load_flight_policy
+
+    assert isinstance(load_flight_policy(_flight("sep-relay-reach")), LawPolicy)
+    assert load_flight_policy(_flight("sep-relay-reach")).name == "relay-reach"
+    plain, sep = _tick(_flight("relay-reach")), _tick(_flight("sep-relay-reach"))
+    np.testing.assert_allclose(plain[1:], 0.0, atol=1e-6)  # on its slots: nothing to do
+    push = np.zeros_like(sep)
+    push[1, 0], push[2, 0] = -2.0 / 3.0, 2.0 / 3.0  # f2 west, f3 east
+    np.testing.assert_allclose(sep - plain, push, atol=1e-5)
+    slow = _flight("sep-relay-reach")
+    slow = slow.with_(limits=dataclasses.replace(slow.limits, v_max=(0.5, 0.5, 0.5)))
+    np.testing.assert_allclose(_tick(slow)[2], [0.5, 0.0, 0.0], atol=1e-6)
+    # f3 flying west at 0.5 m/s, 0.1 s of latency: the push sees it 0.05 m closer, 0.15 m
+    # away, and it is 1 m/s; without the latency it is the 2/3 m/s above (limits raised so
+    # that the law's own reply to the motion is not clipped with it)
+    vel = np.zeros((5, 3))
+    vel[2, 0] = -0.5
+
+    def fast(source: str, latency: float):  # noqa: ANN202
+        cfg = _flight(source, law_latency=latency)
+        return cfg.with_(limits=dataclasses.replace(cfg.limits, v_max=(3.0, 3.0, 3.0)))
+
+    for latency, want in ((0.0, 2.0 / 3.0), (0.1, 1.0)):
+        diff = _tick(fast("sep-relay-reach", latency), vel) - _tick(fast("relay-reach", latency),
+                                                                     vel)
+        np.testing.assert_allclose(diff[2], [want, 0.0, 0.0], atol=1e-5)
+
+
+def test_flight_sep_names_are_checked():
+    from resform.deployment.errors import FlightError
+    from resform.deployment.policy import load_flight_policy, separation_source
+
+    assert separation_source("sep-gat-dr") == ("gat-dr", True)
+    assert separation_source("relay-reach") == ("relay-reach", False)
+    for bad in ("sep-", "sep-sep-relay-reach"):
+        with pytest.raises(FlightError, match="takes one policy name"):
+            load_flight_policy(_flight(bad))

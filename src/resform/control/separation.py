@@ -18,34 +18,60 @@ remembers its commands (the predicting laws) remembers its own, without the push
 Measured (``scripts/separation.py``) on ``relay-reach``: on the 36 validation scenarios it
 cuts the mean collision rate from 0.0336 to 0.0129 and the mean e_f from 0.2201 to 0.2188 m;
 on the robustness matrix, the mean collision rate from 0.0106 to 0.0046, with no cell
-brought under 0.005 that was not there. Simulation only: ``resform fly`` does not have it.
+brought under 0.005 that was not there.
 
-Shapes: B environments, F followers, M neighbour slots; torch tensors.
+Written in the array API, as :mod:`resform.control.laws` is: the simulator runs it on torch
+(:class:`Separated`), the flight runtime on NumPy (``policy.source = "sep-<name>"``,
+:class:`resform.deployment.formation.FormationController`, with ``control.law_latency`` as
+the lead and ``d_safe`` twice the simulator's default collision distance).
+
+Shapes: B environments (1 in flight), F followers, M neighbour slots.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-import torch
+from array_api_compat import array_namespace
 
 from resform.simulation.observation import Measurements, PolicyObservation
 from resform.simulation.scenario import Scenario
+
+#: ``SEP + name``: controller (or flown policy) ``name`` with the push.
+SEP = "sep-"
 
 #: m/s: the push at zero distance; half of it at the collision distance (d_safe / 2).
 K_SEP = 2.0
 
 
-def separation_velocity(nbr_rel: torch.Tensor, nbr_mask: torch.Tensor, d_safe: float,
-                        gain: float = K_SEP) -> torch.Tensor:
+def separation_velocity(nbr_rel: Any, nbr_mask: Any, d_safe: float,
+                        gain: float = K_SEP) -> Any:
     """``[B, F, 3]`` push (m/s) away from the sensed drones closer than ``d_safe``.
 
-    Shapes: ``nbr_rel`` ``[B, F, M, 3]`` (p_j - p_i), ``nbr_mask`` ``[B, F, M]``."""
-    dist = torch.linalg.vector_norm(nbr_rel, dim=-1, keepdim=True).clamp(min=1e-6)
-    weight = ((d_safe - dist) / d_safe).clamp(min=0.0) * nbr_mask[..., None]
-    push = -(weight * nbr_rel / dist).sum(dim=-2) * gain
-    norm = torch.linalg.vector_norm(push, dim=-1, keepdim=True)
-    return push * (gain / norm.clamp(min=gain))
+    Shapes: ``nbr_rel`` ``[B, F, M, 3]`` (p_j - p_i), ``nbr_mask`` ``[B, F, M]`` bool."""
+    xp = array_namespace(nbr_rel)  # maximum/minimum: 10x cheaper than clip on NumPy
+    dist = xp.maximum(xp.linalg.vector_norm(nbr_rel, axis=-1, keepdims=True), 1e-6)
+    weight = xp.maximum((d_safe - dist) / d_safe, 0.0) \
+        * xp.astype(nbr_mask, nbr_rel.dtype)[..., None]
+    push = -xp.sum(weight * nbr_rel / dist, axis=-2) * gain
+    norm = xp.linalg.vector_norm(push, axis=-1, keepdims=True)
+    return push * (gain / xp.maximum(norm, gain))
+
+
+def predicted_neighbours(meas: Measurements, lead: float) -> Any:
+    """``[B, F, M, 3]`` each sensed neighbour's relative position ``lead`` s ahead, at the
+    measured relative velocity: ``r_ij + (v_j - v_i) lead``."""
+    return meas.nbr_rel + (meas.nbr_vel - meas.ego_vel[..., None, :]) * lead
+
+
+def separated_command(cmd: Any, meas: Measurements, d_safe: float, lead: float,
+                      v_max: Any) -> Any:
+    """``[B, F, 3]`` velocity command ``cmd`` (m/s) plus the push from the neighbours
+    predicted ``lead`` s ahead, clipped to ``v_max`` (m/s, a number or one per axis)."""
+    xp = array_namespace(cmd)
+    push = separation_velocity(predicted_neighbours(meas, lead), meas.nbr_mask, d_safe)
+    v = xp.asarray(v_max, dtype=cmd.dtype)
+    return xp.minimum(xp.maximum(cmd + xp.astype(push, cmd.dtype), -v), v)
 
 
 class Separated:
@@ -65,10 +91,11 @@ class Separated:
         if hasattr(self.inner, "reset"):
             self.inner.reset()
 
-    def __call__(self, meas: Measurements, obs: PolicyObservation | None = None
-                 ) -> torch.Tensor:
-        act = self.inner(meas, obs).clone()
-        rel = meas.nbr_rel + (meas.nbr_vel - meas.ego_vel[..., None, :]) * self.lead
-        push = separation_velocity(rel, meas.nbr_mask, self.d_safe)
-        act[..., :3] = (act[..., :3] + push / self.v_max).clamp(-1.0, 1.0)
-        return act
+    def __call__(self, meas: Measurements, obs: PolicyObservation | None = None) -> Any:
+        """``[B, F, 4]`` the inner action with the push on its velocity part (in units of
+        ``v_max``, clipped to [-1, 1])."""
+        act = self.inner(meas, obs)
+        xp = array_namespace(act)
+        vel = separated_command(act[..., :3] * self.v_max, meas, self.d_safe, self.lead,
+                                self.v_max) / self.v_max
+        return xp.concat([vel, act[..., 3:]], axis=-1)

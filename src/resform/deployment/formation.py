@@ -28,6 +28,11 @@ no clocks, no safety state, so each part is unit-tested alone (``tests/test_flig
   ``control.law_latency > 0`` has that law swapped for ``relay-ahead``'s, predicting
   ``round(law_latency x control_hz)`` ticks ahead
   (:class:`~resform.control.laws.AheadBackbone`), as ``ahead-gat-dr`` in simulation.
+  ``policy.source = "sep-<name>"`` flies ``name`` with the separation push of
+  :mod:`resform.control.separation` added to each follower's command (the simulator's
+  ``sep-<name>``): away from the sensed drones closer than twice the collision distance,
+  predicted ``control.law_latency`` ahead, then clipped to ``limits.v_max`` again; a
+  policy's or law's remembered commands stay its own, without the push.
 """
 
 from __future__ import annotations
@@ -42,12 +47,14 @@ import array_api_compat.numpy as xnp
 import numpy as np
 
 from resform.control.laws import AheadBackbone
+from resform.control.separation import separated_command
 from resform.deployment.errors import FlightError
 from resform.deployment.flight_config import FlightConfig
-from resform.deployment.policy import LawPolicy, OnnxPolicy
+from resform.deployment.policy import LawPolicy, OnnxPolicy, separation_source
 from resform.deployment.pose import Pose
 from resform.deployment.safety import clip_velocity
 from resform.simulation import memory as leader_memory
+from resform.simulation import schema
 from resform.simulation.observation import (
     follower_self_mask,
     measure,
@@ -263,6 +270,10 @@ class FormationController:
         # to tick (dead-reckoned over the tick period), as the simulator's controller does.
         self.memory: leader_memory.LeaderMemory | None = None
         self.dt = 1.0 / cfg.control.control_hz
+        # sep-<name>: the push's lead is the rig's latency, as the simulator's is its delays
+        self.separation_lead: float | None = (
+            cfg.control.law_latency if separation_source(cfg.policy.source)[1] else None)
+        self.d_safe = 2.0 * schema.COLLISION_DISTANCE
         # relay-sensed's law in the policy's action, predicted through the rig's latency
         self.ahead: AheadBackbone | None = None
         ticks = round(cfg.control.law_latency * cfg.control.control_hz)
@@ -353,8 +364,16 @@ class FormationController:
             # modelled)
             last = self.ahead.ahead.commands[-1]
             self.ahead.ahead.commands[-1] = cmd[1:][None].astype(last.dtype)
+        self._separate(cmd, meas)
         return FormationOutput(cmd, attacked_t[0], link_up[0], action,
                                self_obs, self._nbr.copy(), self._mask.copy())
+
+    def _separate(self, cmd: np.ndarray, meas: Any) -> None:
+        """``sep-<name>``: add the separation push to the followers' rows of ``cmd`` (in
+        place), clipped to ``limits.v_max``; nothing otherwise."""
+        if self.separation_lead is not None:
+            cmd[1:] = separated_command(cmd[None, 1:], meas, self.d_safe,
+                                        self.separation_lead, self.v_max)[0]
 
     def _law_step(self, pos: np.ndarray, ref_p: np.ndarray, ref_v: np.ndarray, meas: Any,
                   obs: Any, attacked: np.ndarray, link_up: np.ndarray) -> FormationOutput:
@@ -365,6 +384,7 @@ class FormationController:
         cmd[0] = self.leader_command(pos[0], ref_p, ref_v)
         cmd[1:] = clip_velocity(np.asarray(self.law.velocity_command(meas)[0], dtype=float),
                                 self.v_max)
+        self._separate(cmd, meas)
         action = np.zeros((self.f, 4), np.float32)
         action[:, :3] = cmd[1:] / self.v_max  # in [-1, 1] of the runtime's limits
         self._nbr[:, :self.n_meas] = obs.nbr_obs[0]

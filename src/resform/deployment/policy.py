@@ -7,6 +7,8 @@ exported from exactly its weights, else a cached export, which needs torch);
 :class:`OnnxPolicy` runs it, one batch of all followers per decision. :class:`LawPolicy`
 flies a law (``policy.source = "relay-reference"``, ...) on the same measurements, with
 its leader memory; :func:`load_flight_policy` picks one for a flight config.
+``policy.source = "sep-<name>"`` flies ``name`` with the separation push
+(:func:`separation_source`; the runtime adds it, :mod:`resform.deployment.formation`).
 """
 
 from __future__ import annotations
@@ -17,10 +19,25 @@ from pathlib import Path
 import numpy as np
 
 from resform.control.laws import KP, KV, LAWS, MemoryLaw
+from resform.control.separation import SEP
 from resform.deployment.errors import FlightError
 from resform.deployment.flight_config import FlightConfig
 
-__all__ = ["LawPolicy", "OnnxPolicy", "load_flight_policy", "resolve_policy_onnx"]
+__all__ = ["LawPolicy", "OnnxPolicy", "load_flight_policy", "resolve_policy_onnx",
+           "separation_source"]
+
+
+def separation_source(source: str) -> tuple[str, bool]:
+    """``(inner source, separated)``: ``"sep-relay-reach"`` is ``("relay-reach", True)``;
+    any other source is itself, unseparated. One push only: ``"sep-sep-..."`` is refused."""
+    src = str(source)
+    if not src.startswith(SEP):
+        return src, False
+    inner = src[len(SEP):]
+    if not inner or inner.startswith(SEP):
+        raise FlightError(f"policy '{src}': {SEP}<name> takes one policy name or file "
+                          f"after the prefix, once (e.g. '{SEP}relay-reach')")
+    return inner, True
 
 
 def _onnx_matches(path: Path, weights_sha256: str) -> bool:
@@ -178,15 +195,14 @@ def load_flight_policy(cfg: FlightConfig) -> OnnxPolicy | LawPolicy:
     (``control.law_tau``, ticked at ``control.control_hz``; ``relay-ahead``, ``relay-keep``,
     ``relay-reach`` and ``relay-judge`` predict ``control.law_latency`` ahead, the last three
     keep a neighbour inside ``formation.comm_range``) or an ONNX policy
-    (:func:`resolve_policy_onnx`; a ``law`` input, too, takes ``control.law_tau``)."""
-    if str(cfg.policy.source).startswith("sep-"):  # resform.control.separation
-        raise FlightError(f"policy '{cfg.policy.source}': the separation push (sep-<name>) "
-                          "runs in simulation only, not yet in flight; fly "
-                          f"'{str(cfg.policy.source)[4:]}' without it")
-    if cfg.policy.source in LAWS:
+    (:func:`resolve_policy_onnx`; a ``law`` input, too, takes ``control.law_tau``).
+    ``sep-<name>`` loads ``name``: the push is the runtime's
+    (:class:`~resform.deployment.formation.FormationController`)."""
+    source, _ = separation_source(cfg.policy.source)
+    if source in LAWS:
         ahead = round(cfg.control.law_latency * cfg.control.control_hz) \
-            if LAWS[cfg.policy.source].ahead else 0
-        return LawPolicy(cfg.policy.source, cfg.control.law_tau, 1.0 / cfg.control.control_hz,
+            if LAWS[source].ahead else 0
+        return LawPolicy(source, cfg.control.law_tau, 1.0 / cfg.control.control_hz,
                          ahead_steps=ahead, comm_range=cfg.comm_range)
-    return OnnxPolicy(resolve_policy_onnx(cfg.policy.source, cfg.policy.onnx_cache),
+    return OnnxPolicy(resolve_policy_onnx(source, cfg.policy.onnx_cache),
                       law_tau=cfg.control.law_tau)

@@ -8,7 +8,7 @@ Classical controllers are built from the scenario; learned ones (``gat``, ``ppo`
 ``gat-dr``, or ``relay-sensed`` itself) with ``relay-ahead``'s law in its place
 (:class:`resform.control.classical.AheadController`). ``sep-<name>`` is any of them with a
 push away from sensed neighbours closer than twice the collision distance
-(:mod:`resform.control.separation`; simulation only).
+(:mod:`resform.control.separation`; also flown: ``policy.source = "sep-<name>"``).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from resform.control.classical import CLASSICAL, AheadController, RelaySensedController
-from resform.control.separation import Separated
+from resform.control.separation import SEP, Separated
 from resform.control.spoofing import SpoofGuard
 from resform.evaluation.rollout import Controller
 from resform.simulation.scenario import Scenario
@@ -36,8 +36,6 @@ ESTIMATOR_NAMES = ("est-displacement",)
 GUARD = "guard-"
 #: ``AHEAD + name``: controller ``name``, on ``relay-sensed``'s law, on ``relay-ahead``'s.
 AHEAD = "ahead-"
-#: ``SEP + name``: controller ``name`` with the separation push.
-SEP = "sep-"
 DISPLAY = {"distance": "Distance", "displacement": "Displacement", "angle": "Angle",
            "nbr-displacement": "Nbr-displacement", "pred-displacement": "Pred-displacement",
            "relay-displacement": "Relay-displacement", "relay-reference": "Relay-reference",
