@@ -6,7 +6,9 @@
 Each axis's hardest tested value (its last in the matrix's order), e_f / cr per
 controller (rows of the same controller and cell must agree across files), then how
 many of the cells each controller has the lowest e_f in, and the lowest e_f among those
-with cr <= 0.005 (issue 14's bar): no figure in the docs is typed by hand.
+with cr <= 0.005 (issue 14's bar): no figure in the docs is typed by hand. A tie (within
+``--tie`` m, default 1 um: float rounding between two runs of the same arithmetic) counts
+for the first column listed.
 """
 
 from __future__ import annotations
@@ -24,6 +26,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("files", nargs="+", help="robustness.json files")
     ap.add_argument("--controllers", required=True, help="comma-separated, in column order")
+    ap.add_argument("--tie", type=float, default=1e-6,
+                    help="m: e_f this close to the lowest is a tie, counted for the first "
+                         "column listed (default 1e-6)")
     args = ap.parse_args()
     cols = args.controllers.split(",")
     by: dict[tuple, dict] = {}
@@ -46,13 +51,17 @@ def main() -> int:
         print(f"| {a} | {hard} | " + " | ".join(
             f"{by[(c, a, hard)]['formation_error']:.3f} / {by[(c, a, hard)]['collision_rate']:.3f}"
             for c in cols) + " |")
+    def first_lowest(ef: dict[str, float]) -> str:
+        best = min(ef.values())
+        return next(c for c in ef if ef[c] <= best + args.tie)
+
     lowest = dict.fromkeys(cols, 0)
     safe = dict.fromkeys([*cols, "none"], 0)
     for a, v in cells:
         ef = {c: by[(c, a, v)]["formation_error"] for c in cols}
-        lowest[min(ef, key=ef.get)] += 1
+        lowest[first_lowest(ef)] += 1
         ok = {c: e for c, e in ef.items() if by[(c, a, v)]["collision_rate"] <= CR_BAR}
-        safe[min(ok, key=ok.get) if ok else "none"] += 1
+        safe[first_lowest(ok) if ok else "none"] += 1
     print(f"\n{len(cells)} cells. Lowest e_f: " + ", ".join(f"{c} {n}" for c, n in lowest.items()))
     print(f"Lowest e_f among cr <= {CR_BAR}: " + ", ".join(f"{c} {n}" for c, n in safe.items()))
     return 0
