@@ -9,9 +9,12 @@ controller plus the push.
 Without ``--ahead`` the push is made from the neighbour positions as measured (the first
 measurement). ``--ahead`` is what ``sep-<name>`` does: the neighbours are first predicted
 to when the push acts, through the scenario's declared measurement and command delays.
+``--horizon T`` pushes from each neighbour's closest approach within the next ``T`` s
+(``Separated(..., horizon=T)``; 0, the default, is ``sep-<name>`` as shipped).
 
-    python scripts/separation.py validation [--controller relay-reach] [--ahead]
+    python scripts/separation.py validation [--controller relay-reach] [--ahead] [--horizon T]
     python scripts/separation.py cells [--controller relay-reach] [--axes a,b,...] [--ahead]
+        [--horizon T]
 """
 
 from __future__ import annotations
@@ -34,11 +37,11 @@ from resform.simulation.scenario import (
 )
 
 
-def _run(scen, name: str, seed: int, separated: bool, ahead: bool = False
-         ) -> tuple[float, float]:
+def _run(scen, name: str, seed: int, separated: bool, ahead: bool = False,
+         horizon: float = 0.0) -> tuple[float, float]:
     ctrl = make_controller(name, scen, None)
     if separated:
-        ctrl = Separated(ctrl, scen, ahead=ahead)
+        ctrl = Separated(ctrl, scen, ahead=ahead, horizon=horizon)
     s = run_episodes(scen, ctrl, name, episodes=10, seed=seed).summary()
     return float(s["formation_error"]), float(s["collision_rate"])
 
@@ -50,6 +53,8 @@ def main() -> None:
     ap.add_argument("--axes", default=",".join(AXIS_NAMES))
     ap.add_argument("--ahead", action="store_true",
                     help="predict the neighbours through the declared delays first")
+    ap.add_argument("--horizon", type=float, default=0.0,
+                    help="s: push from each neighbour's closest approach within this time")
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.part == "validation":
@@ -61,10 +66,11 @@ def main() -> None:
     rows = []
     for name, scen, seed in cases:
         plain = _run(scen, args.controller, seed, False)
-        sep = _run(scen, args.controller, seed, True, args.ahead)
+        sep = _run(scen, args.controller, seed, True, args.ahead, args.horizon)
         rows.append((plain, sep))
         print(f"{name:36s} {args.controller} {plain[0]:.4f} (cr {plain[1]:.3f})  separated"
-              f"{' ahead' if args.ahead else ''} "
+              f"{' ahead' if args.ahead else ''}"
+              f"{f' horizon {args.horizon:g}' if args.horizon else ''} "
               f"{sep[0]:.4f} (cr {sep[1]:.3f})", flush=True)
     p, s = np.array([r[0] for r in rows]), np.array([r[1] for r in rows])
     print(f"mean over {len(rows)}: {args.controller} e_f {p[:, 0].mean():.4f} cr "

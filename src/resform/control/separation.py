@@ -58,18 +58,30 @@ def separation_velocity(nbr_rel: Any, nbr_mask: Any, d_safe: float,
     return push * (gain / xp.maximum(norm, gain))
 
 
-def predicted_neighbours(meas: Measurements, lead: float) -> Any:
+def predicted_neighbours(meas: Measurements, lead: float, horizon: float = 0.0) -> Any:
     """``[B, F, M, 3]`` each sensed neighbour's relative position ``lead`` s ahead, at the
-    measured relative velocity: ``r_ij + (v_j - v_i) lead``."""
-    return meas.nbr_rel + (meas.nbr_vel - meas.ego_vel[..., None, :]) * lead
+    measured relative velocity: ``r0 = r_ij + (v_j - v_i) lead``; with ``horizon > 0`` its
+    closest approach within the ``horizon`` s after that, ``r0 + (v_j - v_i) t*``,
+    ``t* = clip(-(r0 . v_rel) / |v_rel|^2, 0, horizon)``."""
+    v_rel = meas.nbr_vel - meas.ego_vel[..., None, :]
+    r0 = meas.nbr_rel + v_rel * lead
+    if horizon <= 0.0:
+        return r0
+    xp = array_namespace(r0)
+    speed2 = xp.maximum(xp.sum(v_rel * v_rel, axis=-1, keepdims=True), 1e-12)
+    t_star = xp.minimum(xp.maximum(-xp.sum(r0 * v_rel, axis=-1, keepdims=True) / speed2,
+                                   0.0), horizon)
+    return r0 + v_rel * t_star
 
 
 def separated_command(cmd: Any, meas: Measurements, d_safe: float, lead: float,
-                      v_max: Any) -> Any:
+                      v_max: Any, horizon: float = 0.0) -> Any:
     """``[B, F, 3]`` velocity command ``cmd`` (m/s) plus the push from the neighbours
-    predicted ``lead`` s ahead, clipped to ``v_max`` (m/s, a number or one per axis)."""
+    predicted ``lead`` s ahead (:func:`predicted_neighbours`), clipped to ``v_max`` (m/s, a
+    number or one per axis)."""
     xp = array_namespace(cmd)
-    push = separation_velocity(predicted_neighbours(meas, lead), meas.nbr_mask, d_safe)
+    push = separation_velocity(predicted_neighbours(meas, lead, horizon), meas.nbr_mask,
+                               d_safe)
     v = xp.asarray(v_max, dtype=cmd.dtype)
     return xp.minimum(xp.maximum(cmd + xp.astype(push, cmd.dtype), -v), v)
 
@@ -78,10 +90,14 @@ class Separated:
     """``inner`` with :func:`separation_velocity` added to its velocity command. ``ahead``
     (the default, ``sep-<name>``) predicts the neighbours through the declared delays;
     ``ahead = False`` pushes from the positions as measured (kept to rerun the first
-    measurement)."""
+    measurement). ``horizon`` (s): push from each neighbour's closest approach within that
+    time (:func:`predicted_neighbours`; 0, the default, is the neighbour when the push
+    acts)."""
 
-    def __init__(self, inner: Any, scenario: Scenario, ahead: bool = True) -> None:
+    def __init__(self, inner: Any, scenario: Scenario, ahead: bool = True,
+                 horizon: float = 0.0) -> None:
         self.inner = inner
+        self.horizon = float(horizon)
         self.d_safe = 2.0 * scenario.collision_distance
         self.v_max = scenario.dynamics.v_max
         steps = scenario.sensing.delay + scenario.actuation.delay if ahead else 0
@@ -97,5 +113,5 @@ class Separated:
         act = self.inner(meas, obs)
         xp = array_namespace(act)
         vel = separated_command(act[..., :3] * self.v_max, meas, self.d_safe, self.lead,
-                                self.v_max) / self.v_max
+                                self.v_max, self.horizon) / self.v_max
         return xp.concat([vel, act[..., 3:]], axis=-1)
