@@ -14,7 +14,7 @@ to when the push acts, through the scenario's declared measurement and command d
 
     python scripts/separation.py validation [--controller relay-reach] [--ahead] [--horizon T]
     python scripts/separation.py cells [--controller relay-reach] [--axes a,b,...] [--ahead]
-        [--horizon T]
+        [--horizon T] [--seed S]
 """
 
 from __future__ import annotations
@@ -53,15 +53,19 @@ def main() -> None:
     ap.add_argument("--axes", default=",".join(AXIS_NAMES))
     ap.add_argument("--ahead", action="store_true",
                     help="predict the neighbours through the declared delays first")
+    ap.add_argument("--seed", type=int, default=None,
+                    help="evaluation seed (default: the validation seed, or 0 for the cells)")
     ap.add_argument("--horizon", type=float, default=0.0,
                     help="s: push from each neighbour's closest approach within this time")
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.part == "validation":
-        cases = [(v, load_scenario(v), VALIDATION_SEED)
+        seed = VALIDATION_SEED if args.seed is None else args.seed
+        cases = [(v, load_scenario(v), seed)
                  for v in (*VALIDATION_SCENARIOS, *VALIDATION_EXTENSION)]
     else:
-        cases = [(c.name, validate_scenario_dict(c.scenario, name=c.scenario["name"]), 0)
+        seed = 0 if args.seed is None else args.seed
+        cases = [(c.name, validate_scenario_dict(c.scenario, name=c.scenario["name"]), seed)
                  for c in build_cells(args.axes.split(","))]
     rows = []
     for name, scen, seed in cases:

@@ -92,6 +92,30 @@ def test_ahead_pushes_away_from_where_the_neighbour_will_be():
     assert torch.allclose(ahead(meas, out.obs), want, atol=1e-5)
 
 
+def test_the_horizon_pushes_from_the_closest_approach():
+    """A neighbour 1 m east and 0.1 m north, closing at 2 m/s along x: its closest approach
+    is 0.5 s away (0.1 m north); within a 0.3 s horizon it is at 0.4 m east; a neighbour at
+    rest relative to the follower, or one moving away, is where it is for any horizon.
+    NumPy and torch agree (the flight runs the NumPy one)."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    sep = _sep()
+    rel = torch.tensor([[[[1.0, 0.1, 0.0], [0.2, 0.0, 0.0], [0.2, 0.0, 0.0]]]])
+    vel = torch.tensor([[[[-2.0, 0.0, 0.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]]])
+    meas = SimpleNamespace(nbr_rel=rel, nbr_vel=vel, ego_vel=torch.zeros(1, 1, 3))
+    got = sep.predicted_neighbours(meas, 0.0, 0.3)
+    assert torch.allclose(got[0, 0], torch.tensor([[0.4, 0.1, 0.0], [0.2, 0.0, 0.0],
+                                                   [0.2, 0.0, 0.0]]), atol=1e-6)
+    assert torch.allclose(sep.predicted_neighbours(meas, 0.0, 1.0)[0, 0, 0],
+                          torch.tensor([0.0, 0.1, 0.0]), atol=1e-6)
+    assert torch.equal(sep.predicted_neighbours(meas, 0.0), rel)  # no horizon: as it is
+    as_np = SimpleNamespace(**{k: v.numpy() for k, v in vars(meas).items()})
+    np.testing.assert_allclose(sep.predicted_neighbours(as_np, 0.05, 0.3),
+                               sep.predicted_neighbours(meas, 0.05, 0.3).numpy(), atol=1e-6)
+
+
 def test_sep_name_wraps_any_controller_and_flies():
     scen = load_scenario("valx-05")  # every follower jammed, a sensing delay, collisions
     ctrl = make_controller("sep-relay-reach", scen)
