@@ -10,7 +10,8 @@ Without ``--ahead`` the push is made from the neighbour positions as measured (t
 measurement). ``--ahead`` is what ``sep-<name>`` does: the neighbours are first predicted
 to when the push acts, through the scenario's declared measurement and command delays.
 ``--horizon T`` pushes from each neighbour's closest approach within the next ``T`` s
-(``Separated(..., horizon=T)``; 0, the default, is ``sep-<name>`` as shipped).
+(``Separated(..., horizon=T)``; 0, the script's default, is the push before the horizon;
+``sep-<name>`` takes ``resform.control.separation.HORIZON``, 0.3 s).
 
     python scripts/separation.py validation [--controller relay-reach] [--ahead] [--horizon T]
     python scripts/separation.py cells [--controller relay-reach] [--axes a,b,...] [--ahead]

@@ -31,7 +31,8 @@ no clocks, no safety state, so each part is unit-tested alone (``tests/test_flig
   ``policy.source = "sep-<name>"`` flies ``name`` with the separation push of
   :mod:`resform.control.separation` added to each follower's command (the simulator's
   ``sep-<name>``): away from the sensed drones closer than twice the collision distance,
-  predicted ``control.law_latency`` ahead, then clipped to ``limits.v_max`` again; a
+  predicted ``control.law_latency`` ahead and then to their closest approach within
+  ``separation.HORIZON`` (0.3 s), then clipped to ``limits.v_max`` again; a
   policy's or law's remembered commands stay its own, without the push.
 """
 
@@ -47,7 +48,7 @@ import array_api_compat.numpy as xnp
 import numpy as np
 
 from resform.control.laws import AheadBackbone
-from resform.control.separation import separated_command
+from resform.control.separation import HORIZON, separated_command
 from resform.deployment.errors import FlightError
 from resform.deployment.flight_config import FlightConfig
 from resform.deployment.policy import LawPolicy, OnnxPolicy, separation_source
@@ -373,7 +374,7 @@ class FormationController:
         place), clipped to ``limits.v_max``; nothing otherwise."""
         if self.separation_lead is not None:
             cmd[1:] = separated_command(cmd[None, 1:], meas, self.d_safe,
-                                        self.separation_lead, self.v_max)[0]
+                                        self.separation_lead, self.v_max, HORIZON)[0]
 
     def _law_step(self, pos: np.ndarray, ref_p: np.ndarray, ref_v: np.ndarray, meas: Any,
                   obs: Any, attacked: np.ndarray, link_up: np.ndarray) -> FormationOutput:
