@@ -82,9 +82,10 @@ def test_ahead_pushes_away_from_where_the_neighbour_will_be():
     mask[..., 0] = True
     meas = out.meas._replace(nbr_rel=rel, nbr_vel=vel, nbr_mask=mask)
     plain = make_controller("relay-reach", scen, None)(meas, out.obs)
-    now = sep.Separated(make_controller("relay-reach", scen, None), scen, ahead=False)
+    now = sep.Separated(make_controller("relay-reach", scen, None), scen, ahead=False,
+                        horizon=0.0)
     assert now.lead == 0.0 and torch.allclose(now(meas, out.obs), plain)
-    ahead = sep.Separated(make_controller("relay-reach", scen, None), scen)  # the default
+    ahead = sep.Separated(make_controller("relay-reach", scen, None), scen, horizon=0.0)
     assert abs(ahead.lead - scen.sensing.delay * scen.dt) < 1e-12
     ahead.lead = 0.35
     want = plain.clone()
@@ -114,6 +115,24 @@ def test_the_horizon_pushes_from_the_closest_approach():
     as_np = SimpleNamespace(**{k: v.numpy() for k, v in vars(meas).items()})
     np.testing.assert_allclose(sep.predicted_neighbours(as_np, 0.05, 0.3),
                                sep.predicted_neighbours(meas, 0.05, 0.3).numpy(), atol=1e-6)
+
+
+def test_a_predicted_contact_pushes_along_where_the_neighbour_is():
+    """Head-on: a neighbour 0.2 m east closing at 1 m/s along x reaches the follower within
+    the horizon; its closest approach (0, 0, 0) has no direction, so the push is along the
+    neighbour's present bearing, west, at the full 2 m/s; never zero."""
+    from types import SimpleNamespace
+
+    sep = _sep()
+    meas = SimpleNamespace(nbr_rel=torch.tensor([[[[0.2, 0.0, 0.0]]]]),
+                           nbr_vel=torch.tensor([[[[-1.0, 0.0, 0.0]]]]),
+                           ego_vel=torch.zeros(1, 1, 3),
+                           nbr_mask=torch.ones(1, 1, 1, dtype=torch.bool))
+    assert torch.allclose(sep.predicted_neighbours(meas, 0.0, 0.3), torch.zeros(1, 1, 1, 3))
+    cmd = sep.separated_command(torch.zeros(1, 1, 3), meas, 0.3, 0.0, 3.0, sep.HORIZON)
+    assert torch.allclose(cmd, torch.tensor([[[-2.0, 0.0, 0.0]]]), atol=1e-4)
+    before = sep.separated_command(torch.zeros(1, 1, 3), meas, 0.3, 0.0, 3.0, 0.0)
+    assert torch.allclose(before, torch.tensor([[[-2.0 / 3.0, 0.0, 0.0]]]), atol=1e-6)
 
 
 def test_sep_name_wraps_any_controller_and_flies():
@@ -174,7 +193,8 @@ def test_flight_flies_sep_with_the_push_on_the_law():
     """``policy.source = "sep-relay-reach"`` flies ``relay-reach`` plus the simulator's
     push: two followers on slots 0.2 m apart, at rest, are pushed apart at
     ``2 (0.3 - 0.2) / 0.3 = 2/3`` m/s, the others not at all; clipped to
-    ``limits.v_max``; the push acts ``control.law_latency`` ahead."""
+    ``limits.v_max``; the push acts ``control.law_latency`` ahead, on the closest approach
+    within the 0.3 s horizon."""
     import dataclasses
 
     import numpy as np
@@ -191,9 +211,10 @@ def test_flight_flies_sep_with_the_push_on_the_law():
     slow = _flight("sep-relay-reach")
     slow = slow.with_(limits=dataclasses.replace(slow.limits, v_max=(0.5, 0.5, 0.5)))
     np.testing.assert_allclose(_tick(slow)[2], [0.5, 0.0, 0.0], atol=1e-6)
-    # f3 flying west at 0.5 m/s, 0.1 s of latency: the push sees it 0.05 m closer, 0.15 m
-    # away, and it is 1 m/s; without the latency it is the 2/3 m/s above (limits raised so
-    # that the law's own reply to the motion is not clipped with it)
+    # f3 flying west at 0.5 m/s towards f2: its closest approach within 0.3 s is 0.05 m
+    # (push 2 (0.3 - 0.05) / 0.3 = 5/3 m/s); with 0.1 s of latency it starts 0.15 m away
+    # and reaches contact (a head-on course: the push is along where f2 is, 2 m/s). Limits
+    # raised so that the law's own reply to the motion is not clipped with it.
     vel = np.zeros((5, 3))
     vel[2, 0] = -0.5
 
@@ -201,7 +222,7 @@ def test_flight_flies_sep_with_the_push_on_the_law():
         cfg = _flight(source, law_latency=latency)
         return cfg.with_(limits=dataclasses.replace(cfg.limits, v_max=(3.0, 3.0, 3.0)))
 
-    for latency, want in ((0.0, 2.0 / 3.0), (0.1, 1.0)):
+    for latency, want in ((0.0, 5.0 / 3.0), (0.1, 2.0)):
         diff = _tick(fast("sep-relay-reach", latency), vel) - _tick(fast("relay-reach", latency),
                                                                      vel)
         np.testing.assert_allclose(diff[2], [want, 0.0, 0.0], atol=1e-5)

@@ -57,8 +57,9 @@ def separation_velocity(nbr_rel: Any, nbr_mask: Any, d_safe: float,
     """``[B, F, 3]`` push (m/s) away from the sensed drones closer than ``d_safe``.
 
     ``now``: where each neighbour is when the push acts, for a ``nbr_rel`` that is a
-    predicted closest approach; where that approach is a contact (under 1 mm, a head-on
-    course) it has no direction, and the push is along ``now`` instead.
+    predicted closest approach; where that approach is a contact (a head-on course: under
+    the 1 um floor below which the direction is lost to rounding, and the push would be
+    zero) the push is along ``now`` instead.
 
     Shapes: ``nbr_rel`` ``[B, F, M, 3]`` (p_j - p_i), ``nbr_mask`` ``[B, F, M]`` bool,
     ``now`` as ``nbr_rel``."""
@@ -67,7 +68,7 @@ def separation_velocity(nbr_rel: Any, nbr_mask: Any, d_safe: float,
     unit = nbr_rel / dist
     if now is not None:
         now_dist = xp.maximum(xp.linalg.vector_norm(now, axis=-1, keepdims=True), 1e-6)
-        unit = xp.where(dist > 1e-3, unit, now / now_dist)
+        unit = xp.where(dist > 1e-6, unit, now / now_dist)
     weight = xp.maximum((d_safe - dist) / d_safe, 0.0) \
         * xp.astype(nbr_mask, nbr_rel.dtype)[..., None]
     push = -xp.sum(weight * unit, axis=-2) * gain
