@@ -764,14 +764,16 @@ def test_sep_relay_reach_keeps_close_slots_apart_in_flight(rig_factory) -> None:
     on fakes, with two slots 0.2 m apart: the push holds them further apart, at a cost in
     those two drones' formation error only.
 
-    Measured (2026-12-24, 3 flights each): f2-f3 distance min 0.253-0.255 m, mean 0.319-0.320
-    with the push; 0.188-0.190 / 0.244 without. Formation error mean f2 0.050-0.051 and f3
-    0.082-0.084 with it, 0.026-0.027 and 0.060-0.061 without; f4, f5 0.023-0.029 either way.
-    Bounds: the minimum distance above 0.23 m and 4 cm above the law's; f4, f5 below 0.06 m.
+    Measured (2026-12-24, 3 flights each, the push with its 0.3 s look-ahead): f2-f3
+    distance min 0.284 m, mean 0.324-0.325 with the push; 0.187-0.191 / 0.243-0.244
+    without (the push without the look-ahead: 0.253-0.255 / 0.319-0.320). Formation error
+    mean f2 0.052 and f3 0.085-0.087 with it, 0.025-0.028 and 0.057-0.061 without; f4, f5
+    0.021-0.029 either way. Bounds: the minimum distance above 0.26 m and 6 cm above the
+    law's; f4, f5 below 0.06 m.
     """
     res, gap, mean = _close_pair_flight(rig_factory, "sep-relay-reach")
     _, plain_gap, _ = _close_pair_flight(rig_factory, "relay-reach")
-    assert gap.min() > 0.23 and gap.min() > plain_gap.min() + 0.04, (gap.min(),
+    assert gap.min() > 0.26 and gap.min() > plain_gap.min() + 0.06, (gap.min(),
                                                                      plain_gap.min())
     assert (mean[2:] < 0.06).all(), mean
     assert res.overruns <= 0.05 * res.ticks
