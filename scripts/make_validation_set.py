@@ -28,6 +28,15 @@ within reach, and 0.82-1.0 m, blind, in turn; d_c = 0.8 m), a measurement delay,
 delay (2-10 steps) and the quadrotor (Tello and Crazyflie). Every jammer covers its target
 at the start, or for "all" at least the nearest follower (its first version did not: two of
 its eight scenarios carried no attack).
+
+The rate-limit set (issue 14), for choosing the laws' gains under a command rate limit:
+
+    .venv/bin/python scripts/make_validation_set.py --rate-limit --count 6 --seed 2 \
+        --out src/resform/simulation/scenarios/validation
+
+``valr-00`` ... ``valr-05``: the same geometry draws, the six trajectory types in turn, a
+command rate limit drawn in 1-4 m/s^2 per axis (``actuation.rate_limit``), and a jammer on
+one follower, then on every follower in range, in turn (covering its target, as above).
 """
 
 from __future__ import annotations
@@ -215,6 +224,29 @@ def extension_text(index: int, rng: random.Random) -> str:
     return "\n".join(lines) + "\n"
 
 
+def rate_limit_text(index: int, rng: random.Random) -> str:
+    # The six trajectory types in turn (the kinds cycle with the index, as everywhere); a
+    # limit on how fast the velocity command may change, drawn in 1-4 m/s^2, where the
+    # paper-speed paths (0.8-2.5 m/s) need up to a few m/s^2 at their corners and turns.
+    from resform.simulation.formations import shape_offsets
+
+    kind, n, spacing, traj, centre = draw_geometry(
+        rng, index, traj_type=TRAJECTORIES[index % len(TRAJECTORIES)])
+    offsets = shape_offsets(kind, n, spacing)
+    target = rng.randrange(n) if index % 2 == 0 else None
+    threat = "dos-one" if target is not None else "dos-all"
+    limit = _r(rng.uniform(1.0, 4.0))
+    lines = head_lines(
+        f"# Validation rate-limit scenario {index} (scripts/make_validation_set.py "
+        f"--rate-limit): {kind} of {n}, {threat}, rate limit {limit} m/s^2.",
+        f"valr-{index:02d}",
+        f"validation rate limit: {kind} of {n} followers, {limit} m/s^2, {threat}",
+        3000 + index, kind, n, spacing, traj, centre)
+    lines += ["", _covering_threat(rng, target, offsets, centre).rstrip("\n")]
+    lines += ["", "[actuation]", f"rate_limit = {limit}"]
+    return "\n".join(lines) + "\n"
+
+
 def write_set(files: dict[str, str], out: str) -> None:
     """Write ``{file name: text}`` into the directory ``out`` (made if missing)."""
     folder = Path(out)
@@ -236,6 +268,12 @@ def extension_set(count: int, seed: int) -> dict[str, str]:
     return {f"valx-{k:02d}.toml": extension_text(k, rng) for k in range(count)}
 
 
+def rate_limit_set(count: int, seed: int) -> dict[str, str]:
+    """``{file name: TOML text}`` of the rate-limit set (``valr-XX``)."""
+    rng = random.Random(seed)
+    return {f"valr-{k:02d}.toml": rate_limit_text(k, rng) for k in range(count)}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--count", type=int, default=12, help="scenarios to write")
@@ -244,8 +282,11 @@ def main() -> int:
     ap.add_argument("--extension", action="store_true",
                     help="write the off-paper extension valx-XX (edge of sensing, delays, "
                          "quadrotor) instead of val-XX")
+    ap.add_argument("--rate-limit", action="store_true",
+                    help="write the rate-limit set valr-XX instead of val-XX")
     a = ap.parse_args()
-    make = extension_set if a.extension else validation_set
+    make = (rate_limit_set if a.rate_limit else extension_set if a.extension
+            else validation_set)
     write_set(make(a.count, a.seed), a.out)
     return 0
 

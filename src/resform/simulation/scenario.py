@@ -29,7 +29,7 @@ from resform.simulation.schema import TRAJECTORY_TYPES, UNSET, FieldError, Table
 __all__ = ["TRAJECTORY_TYPES", "Actuation", "Attacker", "Bursts", "Duty", "Dynamics", "LinkLoss",
            "Scenario", "ScenarioError", "Sensing", "SpawnRegion", "Trajectory", "load_scenario",
            "scenario_to_dict", "validate_scenario_dict", "VALIDATION_SCENARIOS",
-           "VALIDATION_EXTENSION"]
+           "VALIDATION_EXTENSION", "VALIDATION_RATE_LIMIT"]
 BUILTIN_MISSIONS = (
     "circle-no-attack",
     "circle",
@@ -53,6 +53,9 @@ VALIDATION_SCENARIOS = tuple(f"val-{k:02d}" for k in range(12))
 #: the learning-free laws differ (``scripts/law_validation.py`` scores them on both sets;
 #: ``resform compare`` selects on the twelve alone, so that its reports stay comparable).
 VALIDATION_EXTENSION = tuple(f"valx-{k:02d}" for k in range(24))
+#: Validation under a command rate limit (scripts/make_validation_set.py --rate-limit), for
+#: the learning-free laws' gains there (issue 14; docs/design.md, "The rate limit").
+VALIDATION_RATE_LIMIT = tuple(f"valr-{k:02d}" for k in range(6))
 #: The randomised training scenarios (scripts/make_dr_pool.py), members of ``train-dr``.
 DR_SCENARIOS = tuple(f"dr-{k:02d}" for k in range(16))
 #: Built-in training pools (``scenarios/pools/``): several scenarios trained on in turn
@@ -566,7 +569,8 @@ def scenario_to_dict(s: Scenario) -> dict:
 def _builtin_folder(name: str) -> str | None:
     """The folder under ``scenarios/`` that holds built-in scenario ``name`` ("" for the
     top level), or ``None`` when ``name`` is not built in."""
-    if name in VALIDATION_SCENARIOS or name in VALIDATION_EXTENSION:
+    if name in VALIDATION_SCENARIOS or name in VALIDATION_EXTENSION \
+            or name in VALIDATION_RATE_LIMIT:
         return "validation/"
     if name in DR_SCENARIOS:
         return "train-dr/"
