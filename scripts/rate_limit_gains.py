@@ -6,7 +6,8 @@ time constant ``tau`` (``resform.control.laws.critical_gains``: both poles at
 ``-1 / (2 tau)``). Behind a rate limiter (``actuation.rate_limit`` R, m/s^2 per axis) that
 loop oscillates and diverges (``docs/design.md``, "Why every law fails at the 2 m/s^2 rate
 limit"). The candidate rule: the gains of ``tau_law = max(tau, c / R)``, ``c`` in m/s (the
-velocity change the limiter takes ``c / R`` s to slew); ``c = 0`` is the law as shipped.
+velocity change the limiter takes ``c / R`` s to slew; ``law_time_constant``); ``c = 0`` is
+the law before the rule (the package's ``RATE_LIMIT_SLEW`` is the pick, 0.5 m/s).
 Each candidate flies ``--controller`` on the rate-limit validation set ``valr-00`` ...
 ``valr-05`` (10 episodes, the validation seed); the pick is the lowest mean e_f (a tie
 within 0.1 mm goes to the smaller ``c``).
@@ -22,19 +23,11 @@ import argparse
 import numpy as np
 import torch
 
-from resform.control.classical import CLASSICAL
+from resform.control.classical import CLASSICAL, law_time_constant
 from resform.control.laws import critical_gains
 from resform.evaluation.compare import VALIDATION_SEED
 from resform.evaluation.rollout import run_episodes
-from resform.simulation.core import velocity_time_constant
 from resform.simulation.scenario import VALIDATION_RATE_LIMIT, load_scenario
-
-
-def law_time_constant(scen, c: float) -> float:  # noqa: ANN001
-    """``max(tau, c / R)`` for a scenario with a rate limit ``R``, else ``tau``."""
-    tau = velocity_time_constant(scen)
-    limit = scen.actuation.rate_limit
-    return tau if limit is None or c <= 0 else max(tau, c / limit)
 
 
 def run(scen, controller: str, c: float, seed: int) -> tuple[float, float]:  # noqa: ANN001

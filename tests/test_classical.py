@@ -867,3 +867,35 @@ def test_relay_judge_is_relay_ahead_where_no_slot_is_isolated_and_runs_on_numpy(
                         replace(LAWS["relay-judge"], keep="neighbour"))
     with pytest.raises(ValueError, match="a judged move is a slot move"):
         MemoryLaw("judge-neighbour", 0.1, 0.02, comm_range=0.8)
+
+
+def test_relay_laws_slow_their_gains_to_a_declared_rate_limit():
+    """``law_time_constant``: the velocity loop's tau, or ``RATE_LIMIT_SLEW / R`` (0.5 / R
+    s) behind a command rate limit R when that is slower; the relay family's gains follow
+    it (at R = 2 m/s^2, tau_law 0.25 s: k_p = 4, k_v = 4), every other scenario keeps the
+    loop's own. On ``valr-00`` (R 1.48 m/s^2) the law at the loop's gains oscillates (0.33
+    m over 10 episodes, seed 500, ``docs/rate_limit_validation.txt``) and the slowed one
+    holds (0.048): bounds on 2 episodes, 0.15 m and 0.2 m."""
+    import dataclasses
+
+    from resform.control.classical import RATE_LIMIT_SLEW, law_time_constant
+    from resform.control.laws import critical_gains
+
+    circle = load_scenario("circle")
+    assert law_time_constant(circle) == pytest.approx(0.1)
+    limited = dataclasses.replace(circle, actuation=dataclasses.replace(circle.actuation,
+                                                                        rate_limit=2.0))
+    assert law_time_constant(limited) == pytest.approx(RATE_LIMIT_SLEW / 2.0) == 0.25
+    fast = dataclasses.replace(circle, actuation=dataclasses.replace(circle.actuation,
+                                                                     rate_limit=20.0))
+    assert law_time_constant(fast) == pytest.approx(0.1)  # 0.025 s: the loop is slower
+    for name in ("relay-reference", "relay-sensed", "relay-ahead", "relay-reach"):
+        ctrl = CLASSICAL[name](limited)
+        assert (ctrl.kp, ctrl.kv) == pytest.approx((4.0, 4.0))
+        assert (CLASSICAL[name](circle).kp, CLASSICAL[name](circle).kv) == pytest.approx(
+            (25.0, 10.0))
+    scen = load_scenario("valr-00")
+    slowed = run_episodes(scen, CLASSICAL["relay-reach"](scen), "r", episodes=2, seed=500)
+    loop = run_episodes(scen, CLASSICAL["relay-reach"](scen, *critical_gains(0.1)), "r",
+                        episodes=2, seed=500)
+    assert slowed.summary()["formation_error"] < 0.15 < 0.2 < loop.summary()["formation_error"]

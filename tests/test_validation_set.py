@@ -12,6 +12,7 @@ from pathlib import Path
 from resform.simulation.scenario import (
     BUILTIN_MISSIONS,
     VALIDATION_EXTENSION,
+    VALIDATION_RATE_LIMIT,
     VALIDATION_SCENARIOS,
     load_scenario,
 )
@@ -41,7 +42,10 @@ def test_shipped_files_are_what_the_script_writes():
     extension = {n: t for n, t in files.items() if n.startswith("valx-")}
     assert extension == _script().extension_set(24, 1)
     assert sorted(n[:-5] for n in extension) == list(VALIDATION_EXTENSION)
-    assert set(files) == set(shipped) | set(extension)
+    rate = {n: t for n, t in files.items() if n.startswith("valr-")}
+    assert rate == _script().rate_limit_set(6, 2)
+    assert sorted(n[:-5] for n in rate) == list(VALIDATION_RATE_LIMIT)
+    assert set(files) == set(shipped) | set(extension) | set(rate)
 
 
 def test_every_validation_scenario_loads_and_differs_from_the_missions():
@@ -126,6 +130,26 @@ def test_the_extension_crosses_four_families_with_six_paths_and_none_of_the_miss
         assert (s.attackers[0].targets is None) == bool(k // 4 % 2)  # one, then all
     presets = [s.dynamics.preset for _, s, _ in families["quadrotor"]]
     assert presets == ["tello", "tello", "crazyflie", "crazyflie", "tello", "tello"]
+
+
+def test_the_rate_limit_set_limits_every_command_on_six_paths_and_none_of_the_missions():
+    geometry, formations, jammers = _missions_geometry()
+    types = []
+    for k, name in enumerate(VALIDATION_RATE_LIMIT):
+        s = load_scenario(name)
+        assert s.name == name and s.offsets not in formations
+        assert 1.0 <= s.actuation.rate_limit <= 4.0
+        (t,) = s.trajectories
+        assert (t.type, tuple(sorted(t.params.items()))) not in geometry
+        types.append(t.type)
+        (a,) = s.attackers
+        assert a.position not in jammers and (a.targets is None) == bool(k % 2)
+        slots = range(s.n_followers) if a.targets is None else a.targets
+        start = min(math.dist(a.position, [c + o for c, o in zip(s.leader_spawn.center,
+                                                                  s.offsets[i], strict=True)])
+                    for i in slots)
+        assert start + s.leader_spawn.radius + s.follower_spawn.radius <= a.range
+    assert types == ["circle", "line_x", "line_y", "line_z", "square", "figure_eight"]
 
 
 def _law_script():

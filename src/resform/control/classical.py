@@ -40,6 +40,24 @@ from resform.simulation.scenario import Scenario
 
 Array = Any
 
+#: m/s: behind a command rate limit R (``actuation.rate_limit``, m/s^2 per axis) the relay
+#: laws' critically damped gains are made for a time constant of at least RATE_LIMIT_SLEW / R,
+#: the time the limiter takes to slew that change of velocity; chosen on the rate-limit
+#: validation set from {0, 0.25, 0.5, 1} (``scripts/rate_limit_gains.py``; docs/design.md,
+#: "The rate limit")
+RATE_LIMIT_SLEW = 0.5
+
+
+def law_time_constant(scenario: Scenario, slew: float = RATE_LIMIT_SLEW) -> float:
+    """The time constant (s) the relay laws' critical gains are made for: the velocity
+    loop's, ``max(tau, slew / R)`` under a declared command rate limit ``R``. Critically
+    damped on the loop's own ``tau`` (both poles at ``-1 / (2 tau)``), the law oscillates
+    and diverges behind a limiter it cannot out-slew (2.1 m at 2 m/s^2 on the paper's
+    Circle)."""
+    tau = velocity_time_constant(scenario)
+    limit = scenario.actuation.rate_limit
+    return tau if limit is None or slew <= 0 else max(tau, slew / limit)
+
 
 class AccelerationController(ABC):
     """Base: turns a desired acceleration into the normalised action of the simulator."""
@@ -231,14 +249,16 @@ class RelayReferenceController(RelayDisplacementController):
     :func:`resform.learning.networks.reference_action`: the ego velocity cancels, and the
     slot error obeys ``e'' + e' / tau + e / (4 tau^2) = 0`` (both poles at ``-1 / (2
     tau)``) where the paper's gains (k_p 6, k_v 0.5) give a damping ratio of 0.1. The
-    learning-free partner of ``PPOConfig.residual_law = "reference"``.
+    learning-free partner of ``PPOConfig.residual_law = "reference"``. Behind a declared
+    command rate limit the gains are those of :func:`law_time_constant`, slower; the
+    command is then no longer free of the ego velocity.
     """
 
     name = "relay-reference"
 
     def __init__(self, scenario: Scenario, kp: float | None = None,
                  kv: float | None = None) -> None:
-        kp0, kv0 = laws.critical_gains(velocity_time_constant(scenario))
+        kp0, kv0 = laws.critical_gains(law_time_constant(scenario))
         super().__init__(scenario, kp0 if kp is None else kp, kv0 if kv is None else kv)
 
 
