@@ -889,7 +889,12 @@ def test_relay_laws_slow_their_gains_to_a_declared_rate_limit():
     fast = dataclasses.replace(circle, actuation=dataclasses.replace(circle.actuation,
                                                                      rate_limit=20.0))
     assert law_time_constant(fast) == pytest.approx(0.1)  # 0.025 s: the loop is slower
-    for name in ("relay-reference", "relay-sensed", "relay-ahead", "relay-reach"):
+    from resform.evaluation.controllers import make_controller
+
+    assert (make_controller("sep-relay-reach", limited).inner.kp,
+            make_controller("sep-relay-reach", limited).inner.kv) == pytest.approx((4.0, 4.0))
+    for name in ("relay-reference", "relay-sensed", "relay-ahead", "relay-keep", "relay-reach",
+                 "relay-judge"):
         ctrl = CLASSICAL[name](limited)
         assert (ctrl.kp, ctrl.kv) == pytest.approx((4.0, 4.0))
         assert (CLASSICAL[name](circle).kp, CLASSICAL[name](circle).kv) == pytest.approx(

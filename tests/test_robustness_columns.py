@@ -76,5 +76,10 @@ def test_robustness_merge_replaces_cells_in_place_and_refuses_new_ones(tmp_path,
     assert [(r["controller"], r["value"], r["formation_error"]) for r in changed] == [
         ("b", 2.0, 0.07)]
     (tmp_path / "new.json").write_text(json.dumps([row("c", 2.0, 0.07)]))
+    refused = tmp_path / "refused"
+    monkeypatch.setattr(sys, "argv", ["m", str(tmp_path / "old.json"),
+                                      str(tmp_path / "new.json"), "--cells", "--out",
+                                      str(refused)])
     with pytest.raises(SystemExit, match="replaces rows only"):
         mod.main()
+    assert not refused.exists()  # nothing written

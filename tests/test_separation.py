@@ -133,12 +133,18 @@ def test_a_predicted_contact_pushes_along_where_the_neighbour_is():
     assert torch.allclose(cmd, torch.tensor([[[-2.0, 0.0, 0.0]]]), atol=1e-4)
     before = sep.separated_command(torch.zeros(1, 1, 3), meas, 0.3, 0.0, 3.0, 0.0)
     assert torch.allclose(before, torch.tensor([[[-2.0 / 3.0, 0.0, 0.0]]]), atol=1e-6)
+    # 0.5 mm off the head-on course the approach has its own direction (north): pushed
+    # south at nearly the full 2 m/s, not along the bearing (the 1 um floor, not 1 mm)
+    off = SimpleNamespace(**{**vars(meas), "nbr_rel": torch.tensor([[[[0.2, 5e-4, 0.0]]]])})
+    cmd = sep.separated_command(torch.zeros(1, 1, 3), off, 0.3, 0.0, 3.0, sep.HORIZON)
+    assert cmd[0, 0, 1] < -1.99 and abs(float(cmd[0, 0, 0])) < 1e-3
 
 
 def test_sep_name_wraps_any_controller_and_flies():
     scen = load_scenario("valx-05")  # every follower jammed, a sensing delay, collisions
     ctrl = make_controller("sep-relay-reach", scen)
     assert isinstance(ctrl, separation.Separated) and ctrl.lead > 0
+    assert ctrl.horizon == separation.HORIZON == 0.3  # sep-<name> looks 0.3 s ahead
     assert isinstance(make_controller("sep-guard-displacement", scen).inner.inner,
                       type(make_controller("displacement", scen)))
     with pytest.raises(UnknownControllerError, match="sep-<any of them>"):
@@ -228,12 +234,17 @@ def test_flight_flies_sep_with_the_push_on_the_law():
         np.testing.assert_allclose(diff[2], [want, 0.0, 0.0], atol=1e-5)
 
 
-def test_flight_sep_names_are_checked():
+def test_flight_sep_names_are_checked(tmp_path, monkeypatch):
     from resform.deployment.errors import FlightError
     from resform.deployment.policy import load_flight_policy, separation_source
 
     assert separation_source("sep-gat-dr") == ("gat-dr", True)
     assert separation_source("relay-reach") == ("relay-reach", False)
+    # a policy file named sep-...: the file itself; with the prefix, the file with the push
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sep-model.onnx").write_bytes(b"")
+    assert separation_source("sep-model.onnx") == ("sep-model.onnx", False)
+    assert separation_source("sep-sep-model.onnx") == ("sep-model.onnx", True)
     for bad in ("sep-", "sep-sep-relay-reach"):
         with pytest.raises(FlightError, match="takes one policy name"):
             load_flight_policy(_flight(bad))

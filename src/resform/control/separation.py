@@ -20,10 +20,11 @@ mode. The three constants are fixed, not fitted. A law that remembers its comman
 predicting laws) remembers its own, without the push.
 
 Measured (``scripts/separation.py --ahead --horizon 0.3``) on ``relay-reach``: on the 36
-validation scenarios it cuts the mean collision rate from 0.0336 to 0.0032 and the mean e_f
-from 0.2201 to 0.2149 m; on the robustness matrix, the mean collision rate from 0.0106 to
+validation scenarios it cuts the mean collision rate from 0.0336 to 0.0033 and the mean e_f
+from 0.2201 to 0.2150 m; on the robustness matrix, the mean collision rate from 0.0106 to
 0.0011 (cr <= 0.005 in 90 cells of 93, against 85), at +1.6 mm of mean e_f, most of it in
-the rate-limit and the 1 s replay cells.
+the rate-limit and the 1 s replay cells (+0.4 mm once the relay laws' gains were slowed to
+a declared rate limit, ``resform.control.classical.law_time_constant``).
 
 Written in the array API, as :mod:`resform.control.laws` is: the simulator runs it on torch
 (:class:`Separated`), the flight runtime on NumPy (``policy.source = "sep-<name>"``,

@@ -201,9 +201,10 @@ class LeaderReference:
 
 @dataclass
 class FormationOutput:
-    """One tick's formation computation. ``cmd`` ``[N, 3]`` world velocity (limited);
-    ``attacked``/``link_up`` ``[F]``; ``action`` ``[F, 4]`` raw policy output; observation
-    arrays as fed to the ONNX model."""
+    """One tick's formation computation. ``cmd`` ``[N, 3]`` world velocity (limited, the
+    separation push of ``sep-<name>`` included); ``attacked``/``link_up`` ``[F]``;
+    ``action`` ``[F, 4]`` raw policy output (a law's: its command over ``limits.v_max``),
+    without the push; observation arrays as fed to the ONNX model."""
 
     cmd: np.ndarray
     attacked: np.ndarray
@@ -385,9 +386,9 @@ class FormationController:
         cmd[0] = self.leader_command(pos[0], ref_p, ref_v)
         cmd[1:] = clip_velocity(np.asarray(self.law.velocity_command(meas)[0], dtype=float),
                                 self.v_max)
-        self._separate(cmd, meas)
         action = np.zeros((self.f, 4), np.float32)
-        action[:, :3] = cmd[1:] / self.v_max  # in [-1, 1] of the runtime's limits
+        action[:, :3] = cmd[1:] / self.v_max  # the law's, in [-1, 1] of the runtime's limits
+        self._separate(cmd, meas)  # flown, not in the action (as an ONNX policy's)
         self._nbr[:, :self.n_meas] = obs.nbr_obs[0]
         self._mask[:, :self.n_meas] = obs.nbr_mask[0]
         return FormationOutput(cmd, attacked, link_up, action, obs.self_obs[0],

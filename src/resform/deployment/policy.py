@@ -29,12 +29,14 @@ __all__ = ["LawPolicy", "OnnxPolicy", "load_flight_policy", "resolve_policy_onnx
 
 def separation_source(source: str) -> tuple[str, bool]:
     """``(inner source, separated)``: ``"sep-relay-reach"`` is ``("relay-reach", True)``;
-    any other source is itself, unseparated. One push only: ``"sep-sep-..."`` is refused."""
+    any other source is itself, unseparated, and so is an existing file or directory whose
+    name starts with ``sep-`` (to fly it with the push: ``sep-sep-model.onnx``). One push
+    only: ``"sep-sep-..."`` is refused unless ``sep-...`` is such a file."""
     src = str(source)
-    if not src.startswith(SEP):
+    if not src.startswith(SEP) or Path(src).expanduser().exists():
         return src, False
     inner = src[len(SEP):]
-    if not inner or inner.startswith(SEP):
+    if not inner or (inner.startswith(SEP) and not Path(inner).expanduser().exists()):
         raise FlightError(f"policy '{src}': {SEP}<name> takes one policy name or file "
                           f"after the prefix, once (e.g. '{SEP}relay-reach')")
     return inner, True
