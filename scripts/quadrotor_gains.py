@@ -1,0 +1,65 @@
+"""The learning-free laws' gains on the rigid-body quadrotor: does the validation set
+choose stiffer ones?
+
+On the quadrotor the relay laws make their critically damped gains for the outer velocity
+loop's time constant ``tau = 1 / k_vel`` (0.5-0.56 s), soft gains (k_p 1, k_v 2 /s), and
+every law holds 0.22-0.29 m, a steady lag behind the leader (``docs/design.md``, "Not
+covered"). The candidate rule: the gains of ``tau_gain = f tau`` (``f < 1`` stiffer), with
+the velocity loop's own ``tau`` still in the command ``v_i + tau a_i``; ``f = 1`` is the law
+as shipped. Each candidate flies ``--controller`` on the extension's quadrotor family
+(``valx-03``, ``-07``, ``-11``, ``-15``, ``-19``, ``-23``; 10 episodes, the validation seed);
+the pick is the lowest mean e_f (a tie within 0.1 mm goes to the larger ``f``).
+
+    python scripts/quadrotor_gains.py [--controller relay-reach] [--candidates 1,0.7,0.5,0.35]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from resform.control.classical import CLASSICAL
+from resform.control.laws import critical_gains
+from resform.evaluation.compare import VALIDATION_SEED
+from resform.evaluation.rollout import run_episodes
+from resform.simulation.core import velocity_time_constant
+from resform.simulation.scenario import VALIDATION_EXTENSION, load_scenario
+
+QUADROTOR_FAMILY = VALIDATION_EXTENSION[3::4]  # valx-03, -07, ..., -23
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--controller", default="relay-reach", help="a law of the relay family")
+    ap.add_argument("--candidates", default="1,0.7,0.5,0.35", help="values of f")
+    ap.add_argument("--seed", type=int, default=VALIDATION_SEED)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    cands = [float(f) for f in args.candidates.split(",")]
+    table = np.zeros((len(QUADROTOR_FAMILY), len(cands), 2))
+    for i, name in enumerate(QUADROTOR_FAMILY):
+        scen = load_scenario(name)
+        assert scen.dynamics.model == "quadrotor", name
+        tau = velocity_time_constant(scen)
+        for j, f in enumerate(cands):
+            ctrl = CLASSICAL[args.controller](scen, *critical_gains(f * tau))
+            s = run_episodes(scen, ctrl, args.controller, episodes=10, seed=args.seed).summary()
+            table[i, j] = s["formation_error"], s["collision_rate"]
+        print(f"{name:8s} {scen.dynamics.preset:9s} " + "  ".join(
+            f"f={f:g}: {table[i, j, 0]:.4f} (cr {table[i, j, 1]:.3f})"
+            for j, f in enumerate(cands)), flush=True)
+    mean = table.mean(axis=0)
+    if not np.isfinite(mean).all():
+        raise SystemExit("a non-finite mean: nothing chosen")
+    print("mean               " + "  ".join(f"f={f:g}: {mean[j, 0]:.4f} (cr {mean[j, 1]:.4f})"
+                                            for j, f in enumerate(cands)))
+    best = min(mean[:, 0])
+    pick = next(f for j, f in enumerate(cands) if mean[j, 0] <= best + 1e-4)
+    print(f"pick: f = {pick:g}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
