@@ -11,6 +11,11 @@ as shipped. Each candidate flies ``--controller`` on the extension's quadrotor f
 the pick is the lowest mean e_f (a tie within 0.1 mm goes to the larger ``f``).
 
     python scripts/quadrotor_gains.py [--controller relay-reach] [--candidates 1,0.7,0.5,0.35]
+    python scripts/quadrotor_gains.py --cells [--candidates 1,F] [--seed 0]
+
+``--cells`` flies the candidates on the robustness matrix's quadrotor cells instead (the
+``dynamics`` axis and the combined quadrotor case; evaluation data: judge a pick there,
+never choose one).
 """
 
 from __future__ import annotations
@@ -23,9 +28,10 @@ import torch
 from resform.control.classical import CLASSICAL
 from resform.control.laws import critical_gains
 from resform.evaluation.compare import VALIDATION_SEED
+from resform.evaluation.robustness import build_cells
 from resform.evaluation.rollout import run_episodes
 from resform.simulation.core import velocity_time_constant
-from resform.simulation.scenario import VALIDATION_EXTENSION, load_scenario
+from resform.simulation.scenario import VALIDATION_EXTENSION, load_scenario, validate_scenario_dict
 
 QUADROTOR_FAMILY = VALIDATION_EXTENSION[3::4]  # valx-03, -07, ..., -23
 
@@ -34,26 +40,37 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--controller", default="relay-reach", help="a law of the relay family")
     ap.add_argument("--candidates", default="1,0.7,0.5,0.35", help="values of f")
-    ap.add_argument("--seed", type=int, default=VALIDATION_SEED)
+    ap.add_argument("--seed", type=int, default=None,
+                    help="evaluation seed (default: the validation seed; 0 with --cells)")
+    ap.add_argument("--cells", action="store_true",
+                    help="the matrix's quadrotor cells instead of the validation family")
     args = ap.parse_args()
     torch.set_num_threads(1)
     cands = [float(f) for f in args.candidates.split(",")]
-    table = np.zeros((len(QUADROTOR_FAMILY), len(cands), 2))
-    for i, name in enumerate(QUADROTOR_FAMILY):
-        scen = load_scenario(name)
+    if args.cells:
+        seed = 0 if args.seed is None else args.seed
+        cases = [(c.name, validate_scenario_dict(c.scenario, name=c.scenario["name"]))
+                 for c in build_cells(["dynamics", "combined"])]
+        cases = [(n, sc) for n, sc in cases if sc.dynamics.model == "quadrotor"]
+    else:
+        seed = VALIDATION_SEED if args.seed is None else args.seed
+        cases = [(name, load_scenario(name)) for name in QUADROTOR_FAMILY]
+    args.seed = seed
+    table = np.zeros((len(cases), len(cands), 2))
+    for i, (name, scen) in enumerate(cases):
         assert scen.dynamics.model == "quadrotor", name
         tau = velocity_time_constant(scen)
         for j, f in enumerate(cands):
             ctrl = CLASSICAL[args.controller](scen, *critical_gains(f * tau))
             s = run_episodes(scen, ctrl, args.controller, episodes=10, seed=args.seed).summary()
             table[i, j] = s["formation_error"], s["collision_rate"]
-        print(f"{name:8s} {scen.dynamics.preset:9s} " + "  ".join(
+        print(f"{name:36s} {scen.dynamics.preset:9s} " + "  ".join(
             f"f={f:g}: {table[i, j, 0]:.4f} (cr {table[i, j, 1]:.3f})"
             for j, f in enumerate(cands)), flush=True)
     mean = table.mean(axis=0)
     if not np.isfinite(mean).all():
         raise SystemExit("a non-finite mean: nothing chosen")
-    print("mean               " + "  ".join(f"f={f:g}: {mean[j, 0]:.4f} (cr {mean[j, 1]:.4f})"
+    print(f"{'mean':46s} " + "  ".join(f"f={f:g}: {mean[j, 0]:.4f} (cr {mean[j, 1]:.4f})"
                                             for j, f in enumerate(cands)))
     best = min(mean[:, 0])
     pick = next(f for j, f in enumerate(cands) if mean[j, 0] <= best + 1e-4)
