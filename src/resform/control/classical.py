@@ -47,14 +47,25 @@ Array = Any
 #: "The rate limit")
 RATE_LIMIT_SLEW = 0.5
 
+#: on the rigid-body quadrotor the relay laws' gains are made for this fraction of its
+#: outer velocity loop's time constant ``1 / k_vel``: critically damped for the loop itself
+#: (k_p 1 /s^2, k_v 2 /s) they left a steady lag of 0.22-0.29 m; chosen on the extension's
+#: quadrotor family from {1, 0.7, 0.5, 0.35}, then {0.35, 0.25, 0.18, 0.12}
+#: (``scripts/quadrotor_gains.py``; docs/design.md, "Stiffer gains on the quadrotor")
+QUADROTOR_GAIN_FACTOR = 0.35
 
-def law_time_constant(scenario: Scenario, slew: float = RATE_LIMIT_SLEW) -> float:
+
+def law_time_constant(scenario: Scenario, slew: float = RATE_LIMIT_SLEW,
+                      quadrotor_factor: float = QUADROTOR_GAIN_FACTOR) -> float:
     """The time constant (s) the relay laws' critical gains are made for: the velocity
-    loop's, ``max(tau, slew / R)`` under a declared command rate limit ``R``. Critically
-    damped on the loop's own ``tau`` (both poles at ``-1 / (2 tau)``), the law oscillates
-    and diverges behind a limiter it cannot out-slew (2.1 m at 2 m/s^2 on the paper's
-    Circle)."""
+    loop's ``tau`` (on the quadrotor ``quadrotor_factor / k_vel``, stiffer than its loop),
+    and at least ``slew / R`` under a declared command rate limit ``R``. Critically damped
+    on the point mass's own ``tau`` (both poles at ``-1 / (2 tau)``), the law oscillates and
+    diverges behind a limiter it cannot out-slew (2.1 m at 2 m/s^2 on the paper's Circle).
+    The command keeps the loop's own ``tau``: ``v_i + tau a_i``."""
     tau = velocity_time_constant(scenario)
+    if scenario.dynamics.model == "quadrotor":
+        tau *= quadrotor_factor
     limit = scenario.actuation.rate_limit
     return tau if limit is None or slew <= 0 else max(tau, slew / limit)
 
@@ -249,9 +260,9 @@ class RelayReferenceController(RelayDisplacementController):
     :func:`resform.learning.networks.reference_action`: the ego velocity cancels, and the
     slot error obeys ``e'' + e' / tau + e / (4 tau^2) = 0`` (both poles at ``-1 / (2
     tau)``) where the paper's gains (k_p 6, k_v 0.5) give a damping ratio of 0.1. The
-    learning-free partner of ``PPOConfig.residual_law = "reference"``. Behind a declared
-    command rate limit the gains are those of :func:`law_time_constant`, slower; the
-    command is then no longer free of the ego velocity.
+    learning-free partner of ``PPOConfig.residual_law = "reference"``. The gains are those
+    of :func:`law_time_constant`: slower behind a declared command rate limit, stiffer on
+    the rigid-body quadrotor; the command is then no longer free of the ego velocity.
     """
 
     name = "relay-reference"
