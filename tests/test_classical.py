@@ -904,3 +904,28 @@ def test_relay_laws_slow_their_gains_to_a_declared_rate_limit():
     loop = run_episodes(scen, CLASSICAL["relay-reach"](scen, *critical_gains(0.1)), "r",
                         episodes=2, seed=500)
     assert slowed.summary()["formation_error"] < 0.15 < 0.2 < loop.summary()["formation_error"]
+
+
+def test_relay_laws_are_stiffer_on_the_quadrotor():
+    """On the rigid body the relay laws' gains are made for ``QUADROTOR_GAIN_FACTOR / k_vel``
+    (0.35 x 0.5 s on the Crazyflie: k_p 8.16, k_v 5.71), the command keeping the loop's own
+    0.5 s; the point mass keeps its own. On ``valx-11`` (Crazyflie, one follower jammed) the
+    loop's own gains left 0.136 m over 10 episodes (seed 500,
+    ``docs/quadrotor_gains_validation.txt``) and the stiffer ones 0.026: bounds on 2
+    episodes, 0.06 m and 0.09 m."""
+    from resform.control.classical import QUADROTOR_GAIN_FACTOR, law_time_constant
+    from resform.control.laws import critical_gains
+    from resform.simulation.core import velocity_time_constant
+
+    scen = load_scenario("valx-11")
+    assert scen.dynamics.model == "quadrotor" and scen.dynamics.preset == "crazyflie"
+    tau = velocity_time_constant(scen)
+    assert tau == pytest.approx(0.5) and QUADROTOR_GAIN_FACTOR == 0.35
+    assert law_time_constant(scen) == pytest.approx(0.175)
+    ctrl = CLASSICAL["relay-reach"](scen)
+    assert (ctrl.kp, ctrl.kv, ctrl.tau) == pytest.approx((*critical_gains(0.175), 0.5))
+    assert law_time_constant(load_scenario("valx-00")) == pytest.approx(0.1)  # point mass
+    stiff = run_episodes(scen, ctrl, "r", episodes=2, seed=500).summary()["formation_error"]
+    soft = run_episodes(scen, CLASSICAL["relay-reach"](scen, *critical_gains(tau)), "r",
+                        episodes=2, seed=500).summary()["formation_error"]
+    assert stiff < 0.06 < 0.09 < soft, (stiff, soft)
