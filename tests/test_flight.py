@@ -500,6 +500,33 @@ def test_flight_flies_relay_ahead_with_control_law_latency() -> None:
     assert np.abs(cmds[("relay-ahead", 0.06)] - cmds[("relay-sensed", 0.0)]).max() > 1e-4
 
 
+def test_flight_law_gain_tau_sets_the_critical_laws_gains_only() -> None:
+    """``control.law_gain_tau``: the critically damped laws make their gains for it (0.175 s
+    for a 0.5 s loop, the simulator's quadrotor rule: k_p 8.16, k_v 5.71) and keep
+    ``law_tau`` in their command; the paper's gains ignore it; a bad value names its
+    field."""
+    from dataclasses import replace
+
+    from resform.control.laws import critical_gains
+    from resform.deployment.flight_config import FlightConfigError
+    from resform.deployment.policy import load_flight_policy
+
+    for law, want in (("relay-reach", critical_gains(0.175)), ("relay-sensed",
+                                                                critical_gains(0.175)),
+                      ("displacement", (6.0, 0.5))):
+        cfg = _law_flight_config(law, law_tau=0.5)
+        pol = load_flight_policy(cfg.with_(control=replace(cfg.control, law_gain_tau=0.175)))
+        assert (pol.law.kp, pol.law.kv, pol.law.tau) == pytest.approx((*want, 0.5))
+    plain = load_flight_policy(_law_flight_config("relay-reach", law_tau=0.5)).law
+    assert (plain.kp, plain.kv) == pytest.approx(critical_gains(0.5))
+    raw = flight_config_dict("paper_flight")
+    raw["control"]["law_gain_tau"] = 0.0
+    with pytest.raises(FlightConfigError, match="control.law_gain_tau"):
+        validate_flight_dict(raw, name="test")
+    raw["control"]["law_gain_tau"] = 0.175
+    assert validate_flight_dict(raw, name="test").control.law_gain_tau == 0.175
+
+
 @pytest.mark.parametrize("law", ["displacement", "pred-displacement", "relay-displacement"])
 def test_flight_flies_each_law_with_its_gains(law: str) -> None:
     """Every law of ``resform.control.laws.LAWS`` is a ``policy.source``: the paper's gains

@@ -150,7 +150,11 @@ class ControlConfig:
     :func:`resform.control.laws.predict_ahead`), as does the law part of an ONNX policy on
     ``relay-sensed``'s law (``gat-dr``,
     :func:`resform.deployment.formation.flies_relay_sensed_law`); every other policy
-    ignores it."""
+    ignores it. ``law_gain_tau``: the time constant (s) the critically damped laws
+    (``relay-reference`` and the laws built on it) make their gains for, when not
+    ``law_tau`` (``None``, the default): the simulator's relay laws on the rigid-body
+    quadrotor take 0.35 of its velocity loop's time constant
+    (``resform.control.classical.QUADROTOR_GAIN_FACTOR``); the command keeps ``law_tau``."""
 
     control_hz: float = 30.0
     leader_kp: float = 1.5
@@ -159,6 +163,7 @@ class ControlConfig:
     velocity_filter_tau: float = 0.05
     law_tau: float = 0.1
     law_latency: float = 0.0
+    law_gain_tau: float | None = None
 
 
 @dataclass(frozen=True)
@@ -299,6 +304,7 @@ class _Control(Table):
     velocity_filter_tau: Annotated[schema.NonNegative, Field(le=1.0)] = UNSET
     law_tau: Annotated[schema.Positive, Field(le=2.0)] = UNSET
     law_latency: Annotated[schema.NonNegative, Field(le=1.0)] = UNSET
+    law_gain_tau: Annotated[schema.Positive, Field(le=2.0)] = UNSET
 
 
 class _Limits(Table):

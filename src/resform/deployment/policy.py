@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from resform.control.laws import KP, KV, LAWS, MemoryLaw
+from resform.control.laws import KP, KV, LAWS, MemoryLaw, critical_gains
 from resform.control.separation import SEP
 from resform.deployment.errors import FlightError
 from resform.deployment.flight_config import FlightConfig
@@ -165,7 +165,9 @@ class LawPolicy:
     remembered commands unlimited (the runtime's own limits rarely bind in formation);
     ``n_max``: the neighbours sensed (the simulator's default buffer); ``comm_range``: the
     sensing range d_c (``formation.comm_range``), which ``relay-keep``, ``relay-reach`` and
-    ``relay-judge`` keep a neighbour inside.
+    ``relay-judge`` keep a neighbour inside; ``gain_tau``: the time constant the critically
+    damped laws make their gains for (``control.law_gain_tau``; ``None``: ``tau``; the
+    paper's gains of ``displacement``, ``pred-`` and ``relay-displacement`` ignore it).
     """
 
     n_max = 6
@@ -174,8 +176,11 @@ class LawPolicy:
     self_dim = 10
 
     def __init__(self, name: str, tau: float, dt: float, ahead_steps: int = 0,
-                 comm_range: float | None = None) -> None:
-        self.law = MemoryLaw(name, tau, dt, ahead_steps=ahead_steps, comm_range=comm_range)
+                 comm_range: float | None = None, gain_tau: float | None = None) -> None:
+        gains = (critical_gains(gain_tau) if gain_tau is not None and LAWS[name].critical
+                 else (None, None))
+        self.law = MemoryLaw(name, tau, dt, kp=gains[0], kv=gains[1], ahead_steps=ahead_steps,
+                             comm_range=comm_range)
         self.name = name
         self.path = Path(name)
         self.metadata: dict[str, str] = {
@@ -205,6 +210,7 @@ def load_flight_policy(cfg: FlightConfig) -> OnnxPolicy | LawPolicy:
         ahead = round(cfg.control.law_latency * cfg.control.control_hz) \
             if LAWS[source].ahead else 0
         return LawPolicy(source, cfg.control.law_tau, 1.0 / cfg.control.control_hz,
-                         ahead_steps=ahead, comm_range=cfg.comm_range)
+                         ahead_steps=ahead, comm_range=cfg.comm_range,
+                         gain_tau=cfg.control.law_gain_tau)
     return OnnxPolicy(resolve_policy_onnx(source, cfg.policy.onnx_cache),
                       law_tau=cfg.control.law_tau)
