@@ -8,7 +8,8 @@ covered"). The candidate rule: the gains of ``tau_gain = f tau`` (``f < 1`` stif
 the velocity loop's own ``tau`` still in the command ``v_i + tau a_i``; ``f = 1`` is the law
 as shipped. Each candidate flies ``--controller`` on the extension's quadrotor family
 (``valx-03``, ``-07``, ``-11``, ``-15``, ``-19``, ``-23``; 10 episodes, the validation seed);
-the pick is the lowest mean e_f (a tie within 0.1 mm goes to the larger ``f``).
+the pick is the lowest mean e_f (a tie within 0.1 mm goes to the first listed, the larger
+``f`` in the default order; ``rate_limit_gains.report_pick``).
 
     python scripts/quadrotor_gains.py [--controller relay-reach] [--candidates 1,0.7,0.5,0.35]
     python scripts/quadrotor_gains.py --cells [--candidates 1,F] [--seed 0]
@@ -24,6 +25,7 @@ import argparse
 
 import numpy as np
 import torch
+from rate_limit_gains import report_pick  # scripts/ is on the path when run as a script
 
 from resform.control.classical import CLASSICAL
 from resform.control.laws import critical_gains
@@ -67,13 +69,7 @@ def main() -> int:
         print(f"{name:36s} {scen.dynamics.preset:9s} " + "  ".join(
             f"f={f:g}: {table[i, j, 0]:.4f} (cr {table[i, j, 1]:.3f})"
             for j, f in enumerate(cands)), flush=True)
-    mean = table.mean(axis=0)
-    if not np.isfinite(mean).all():
-        raise SystemExit("a non-finite mean: nothing chosen")
-    print(f"{'mean':46s} " + "  ".join(f"f={f:g}: {mean[j, 0]:.4f} (cr {mean[j, 1]:.4f})"
-                                            for j, f in enumerate(cands)))
-    best = min(mean[:, 0])
-    pick = next(f for j, f in enumerate(cands) if mean[j, 0] <= best + 1e-4)
+    pick = report_pick(table, cands, "f", width=47)
     print(f"pick: f = {pick:g}")
     return 0
 

@@ -55,15 +55,22 @@ def main() -> int:
         print(f"{name:8s} R {scen.actuation.rate_limit}  " + "  ".join(
             f"c={c:g}: {table[i, j, 0]:.4f} (cr {table[i, j, 1]:.3f})"
             for j, c in enumerate(cands)), flush=True)
+    pick = report_pick(table, cands, "c", width=8)
+    print(f"pick: c = {pick:g} m/s")
+    return 0
+
+
+def report_pick(table: np.ndarray, cands: list[float], symbol: str, width: int) -> float:
+    """Print the mean e_f (cr) of each candidate over ``table`` ``[scenarios, candidates,
+    (e_f, cr)]`` and return the pick: the lowest mean e_f, a tie within 0.1 mm to the first
+    candidate listed. Exits without a pick on a non-finite mean."""
     mean = table.mean(axis=0)
     if not np.isfinite(mean).all():
         raise SystemExit("a non-finite mean: nothing chosen")
-    print("mean    " + "  ".join(f"c={c:g}: {mean[j, 0]:.4f} (cr {mean[j, 1]:.4f})"
-                                 for j, c in enumerate(cands)))
+    print(f"{'mean':{width}s}" + "  ".join(
+        f"{symbol}={c:g}: {mean[j, 0]:.4f} (cr {mean[j, 1]:.4f})" for j, c in enumerate(cands)))
     best = min(mean[:, 0])
-    pick = next(c for j, c in enumerate(cands) if mean[j, 0] <= best + 1e-4)
-    print(f"pick: c = {pick:g} m/s")
-    return 0
+    return next(c for j, c in enumerate(cands) if mean[j, 0] <= best + 1e-4)
 
 
 if __name__ == "__main__":

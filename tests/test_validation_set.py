@@ -229,3 +229,22 @@ def test_law_validation_tells_a_predicting_law_from_a_plain_one_under_a_delay():
     plain, ahead = (res[c]["valx-02"]["formation_error"] for c in ("relay-reference",
                                                                    "relay-ahead"))
     assert ahead < 0.25 * plain
+
+
+def test_gain_grids_pick_the_lowest_mean_and_refuse_a_non_finite_one(capsys):
+    """``scripts/rate_limit_gains.py``'s ``report_pick`` (also the quadrotor grid's): the
+    lowest mean e_f over the scenarios, a tie within 0.1 mm to the first listed, no pick
+    from a non-finite mean."""
+    import numpy as np
+    import pytest
+
+    pick = _load("rate_limit_gains").report_pick
+    table = np.array([[[0.30, 0.0], [0.10, 0.0], [0.10005, 0.0]],
+                      [[0.30, 0.0], [0.20, 0.1], [0.19995, 0.0]]])
+    assert pick(table, [0.0, 0.5, 1.0], "c", width=8) == 0.5  # 0.15 and 0.15: the first
+    assert "c=0.5: 0.1500 (cr 0.0500)" in capsys.readouterr().out
+    table[0, 2, 0] = 0.05
+    assert pick(table, [0.0, 0.5, 1.0], "c", width=8) == 1.0
+    table[1, 0, 0] = float("nan")
+    with pytest.raises(SystemExit, match="non-finite"):
+        pick(table, [0.0, 0.5, 1.0], "c", width=8)
