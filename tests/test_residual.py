@@ -431,10 +431,13 @@ def test_a_law_per_scenario_flies_relay_reference_on_the_quadrotor():
     """Known answer (``law_per_scenario``): an actor saved with the point mass's law
     (tau 0.1 s, a pool's first member), its correction zeroed, given the quadrotor's own
     constants (``1 / k_vel``) commands exactly what ``relay-reference`` commands on the
-    rigid body, step by step; on its saved constants it does not."""
+    rigid body with the loop's own critical gains, step by step; on its saved constants it
+    does not. (The package's ``relay-reference`` now flies stiffer gains there,
+    ``classical.QUADROTOR_GAIN_FACTOR``; the learned law part does not.)"""
     from dataclasses import replace
 
     from resform.control.classical import RelayReferenceController
+    from resform.control.laws import critical_gains
     from resform.learning.networks import law_constants
     from resform.learning.policies import PolicyController
     from resform.simulation.core import velocity_time_constant
@@ -449,7 +452,8 @@ def test_a_law_per_scenario_flies_relay_reference_on_the_quadrotor():
         law = law_constants(tau, scen.dynamics.v_max) if own else None
         ctl = PolicyController(actor, "law", decision_period=5, dt=scen.dt,
                                memory_source="relay-law", law_refresh=True, law=law)
-        gaps[own] = _stepwise_gap(scen, ctl, RelayReferenceController(scen), 60)
+        gaps[own] = _stepwise_gap(scen, ctl,
+                                  RelayReferenceController(scen, *critical_gains(tau)), 60)
     assert gaps[True] < 1e-5, gaps
     assert gaps[False] > 1e-2, gaps
 
